@@ -1,0 +1,219 @@
+"""An actor process: steps `envs_per_actor` environments with the latest policy plus exploration and streams every
+complete episode to the replay server. No torch: the policy runs in numpy from the broadcast weights.
+
+Call loop::
+
+    wait until the replay server is alive
+    while not stopped:
+        wait while the replay server's rate limiter asks actors to hold back
+        reset the M environments; step them T times in lockstep with explore(pi(o, g)) -- the newest weights are
+        picked up between steps as they arrive (a reference swap, never a wait)
+        put the M episodes (one `Episodes` message) on the episodes key
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+import zenoh
+
+from common.envs import env_spec, make_env
+from common.messages import (
+    Control,
+    Episodes,
+    MessageError,
+    Stats,
+    Weights,
+    key_alive,
+    key_control,
+    key_episodes,
+    key_stats,
+    key_weights,
+)
+from common.policy import NumpyPolicy, explore
+
+
+class WeightsSlot:
+    """Holds the newest decoded `Weights`; written by the Zenoh callback thread, read by the stepping loop."""
+
+    def __init__(self) -> None:
+        self._latest: Weights | None = None
+        self.rejected = 0
+        self.received = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            w = Weights.decode(sample.payload.to_bytes())
+        except MessageError:
+            self.rejected += 1
+            return
+        latest = self._latest
+        if latest is None or w.policy_version > latest.policy_version:
+            self._latest = w  # a single reference assignment: atomic under the GIL
+        self.received += 1
+
+    @property
+    def latest(self) -> Weights | None:
+        return self._latest
+
+
+class ActorProcess:
+    def __init__(self, cfgs: dict, session: zenoh.Session, run_id: str, stop: threading.Event) -> None:
+        self.run_cfg, self.env_cfg, self.cfg = cfgs["run"], cfgs["env"], cfgs["actor"]
+        self.session = session
+        self.run_id = run_id
+        self.stop = stop
+        self.ident = str(self.cfg.actor_id)
+        opts = self.env_cfg.env_options()
+        self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
+        self.spec = env_spec(self.envs[0])
+        self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])
+        self.weights = WeightsSlot()
+        self.policy: NumpyPolicy | None = None
+        self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
+        self._flow_open.set()
+        self._replay_alive = threading.Event()
+        self.env_steps = 0
+        self.episodes = 0
+        self.flow_waits = 0
+        self._success: deque = deque(maxlen=100)
+        self._started = time.monotonic()
+        self._step_time = 0.0
+        self._pub = session.declare_publisher(
+            key_episodes(run_id), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+        )
+        self._stats_pub = session.declare_publisher(key_stats(run_id, "actor", self.ident))
+        self._subs = [
+            session.declare_subscriber(key_weights(run_id), self.weights.on_sample),
+            session.declare_subscriber(key_stats(run_id, "replay"), self._on_replay_stats),
+            session.declare_subscriber(key_control(run_id), self._on_control),
+            session.liveliness().declare_subscriber(key_alive(run_id, "replay"), self._on_replay_alive, history=True),
+        ]
+        self._token = session.liveliness().declare_token(key_alive(run_id, "actor", self.ident))
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_replay_stats(self, sample: zenoh.Sample) -> None:
+        try:
+            allowed = bool(Stats.decode(sample.payload.to_bytes()).values.get("insert_allowed", True))
+        except MessageError:
+            return
+        if allowed:
+            self._flow_open.set()
+        else:
+            self._flow_open.clear()
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            if Control.decode(sample.payload.to_bytes()).command == "stop":
+                self.stop.set()
+        except MessageError:
+            pass
+
+    def _on_replay_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._replay_alive.set()
+        else:
+            self._replay_alive.clear()
+
+    # ------------------------------------------------------------------ acting
+    def _refresh_policy(self) -> None:
+        w = self.weights.latest
+        if w is not None and (self.policy is None or w.policy_version != self.policy.version):
+            self.policy = NumpyPolicy(w)
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        m = self.spec.max_action
+        if self.policy is None:
+            return self.rng.uniform(-m, m, size=(obs.shape[0], self.spec.act_dim)).astype(np.float32)
+        return explore(self.policy(obs, goal), self.rng, self.cfg.noise_eps, self.cfg.random_eps, m)
+
+    def collect(self, seed: int | None = None) -> Episodes:
+        """Run one episode in each environment, in lockstep."""
+        m, t_max, s = len(self.envs), self.spec.horizon, self.spec
+        obs = np.zeros((m, t_max + 1, s.obs_dim), np.float32)
+        ag = np.zeros((m, t_max + 1, s.goal_dim), np.float32)
+        g = np.zeros((m, t_max, s.goal_dim), np.float32)
+        acts = np.zeros((m, t_max, s.act_dim), np.float32)
+        success = np.zeros(m, np.float32)
+        ret = np.zeros(m, np.float32)
+        self._refresh_policy()
+        version = self.policy.version if self.policy is not None else 0
+        cur_g = np.zeros((m, s.goal_dim), np.float32)
+        for i, env in enumerate(self.envs):
+            ob, _ = env.reset(seed=None if seed is None else seed + i)
+            obs[i, 0], ag[i, 0], cur_g[i] = ob["observation"], ob["achieved_goal"], ob["desired_goal"]
+        t0 = time.monotonic()
+        for t in range(t_max):
+            self._refresh_policy()
+            a = self.act(obs[:, t], cur_g)
+            acts[:, t] = a
+            g[:, t] = cur_g
+            for i, env in enumerate(self.envs):
+                ob, r, _term, _trunc, info = env.step(a[i])
+                obs[i, t + 1], ag[i, t + 1] = ob["observation"], ob["achieved_goal"]
+                cur_g[i] = ob["desired_goal"]
+                ret[i] += r
+                if t == t_max - 1:
+                    success[i] = float(info.get("is_success", 0.0))
+        self._step_time += time.monotonic() - t0
+        return Episodes(self.cfg.actor_id, version, obs, ag, g, acts, success, ret)
+
+    def wait_until_replay_alive(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            if self._replay_alive.wait(0.1):
+                return True
+        return self._replay_alive.is_set()
+
+    def run(self) -> None:
+        if not self.wait_until_replay_alive(self.run_cfg.start_timeout_s):
+            if self.stop.is_set():
+                return
+            raise TimeoutError(f"actor {self.ident}: no replay server alive for run {self.run_id!r}")
+        next_stats = 0.0
+        first = True
+        while not self.stop.is_set():
+            if not self._flow_open.is_set():
+                self.flow_waits += 1
+                # Flow control: the replay server's stats message that re-opens inserts releases us.
+                while not self._flow_open.wait(0.1) and not self.stop.is_set():
+                    pass
+            if self.stop.is_set():
+                break
+            seed = self.run_cfg.seed * 1_000_003 + self.cfg.actor_id * 1000 if first else None
+            first = False
+            eps = self.collect(seed)
+            self._pub.put(eps.encode())
+            self.env_steps += eps.n * eps.horizon
+            self.episodes += eps.n
+            self._success.extend(eps.success.tolist())
+            if time.monotonic() >= next_stats:
+                self.publish_stats()
+                next_stats = time.monotonic() + self.cfg.stats_every_s
+
+    def publish_stats(self) -> None:
+        elapsed = max(1e-9, time.monotonic() - self._started)
+        values = {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "env_steps_per_s": self.env_steps / elapsed,
+            "stepping_steps_per_s": self.env_steps / max(1e-9, self._step_time),
+            "success": float(np.mean(self._success)) if self._success else float("nan"),
+            "policy_version": self.policy.version if self.policy is not None else 0,
+            "weights_rejected": self.weights.rejected,
+            "flow_waits": self.flow_waits,
+            "insert_allowed": self._flow_open.is_set(),
+        }
+        self._stats_pub.put(Stats("actor", self.ident, values).encode())
+
+    def close(self) -> None:
+        for e in [*self._subs, self._token, self._pub, self._stats_pub]:
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        for env in self.envs:
+            env.close()

@@ -1,0 +1,101 @@
+"""`coop`: the command line. One subcommand per role, plus the local launcher and the researcher's tools."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import traceback
+from pathlib import Path
+
+from common.config import ConfigError, add_config_args, load_toml, resolve
+from common.transport import install_stop_handlers
+
+COMPONENT_SECTIONS = {
+    "train": ["run", "env", "zenoh", "actor", "replay", "learner"],
+    "replay": ["run", "env", "zenoh", "replay"],
+    "learner": ["run", "env", "zenoh", "replay", "learner"],
+    "actor": ["run", "env", "zenoh", "actor"],
+    "router": ["zenoh"],
+}
+
+HELP = {
+    "train": "Train on one machine: replay server, learner and N actors as separate processes over Zenoh on loopback.",
+    "replay": "Run the replay server (episodes in, HER batches out).",
+    "learner": "Run the DDPG learner (add --with-replay to host the replay server in the same process).",
+    "actor": "Run one actor process.",
+    "router": "Run a Zenoh router for multi-machine runs.",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="coop", description="coop-rl: distributed DDPG + HER over Eclipse Zenoh.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, sections in COMPONENT_SECTIONS.items():
+        p = sub.add_parser(name, help=HELP[name], description=HELP[name])
+        p.add_argument("--config", help="TOML file with any of the flags below (flags override it).")
+        if name == "learner":
+            p.add_argument("--with-replay", action="store_true", help="Host the replay server in this process.")
+        add_config_args(p, sections)
+    _add_tool_parsers(sub)
+    return parser
+
+
+def _add_tool_parsers(sub) -> None:
+    from common import tools
+
+    tools.add_parsers(sub)
+
+
+def _resolve(args: argparse.Namespace) -> dict:
+    toml = load_toml(args.config) if args.config else {}
+    return resolve(COMPONENT_SECTIONS[args.command], args, toml)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command not in COMPONENT_SECTIONS:
+        return int(args.func(args) or 0)
+    try:
+        cfgs = _resolve(args)
+    except ConfigError as e:
+        parser.exit(2, f"coop {args.command}: error: {e}\n")
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    try:
+        if args.command == "train":
+            from common.launcher import train
+
+            return train(cfgs, stop)
+        run_id = cfgs["run"].run_id or "default" if "run" in cfgs else "default"
+        if args.command == "replay":
+            from common.components import run_replay
+
+            run_replay(cfgs, run_id, stop)
+        elif args.command == "learner":
+            from common.components import run_learner
+
+            run_dir = Path(cfgs["run"].run_dir or os.path.join("runs", run_id))
+            run_learner(cfgs, run_id, run_dir, stop, with_replay=args.with_replay)
+        elif args.command == "actor":
+            from common.components import run_actor
+
+            run_actor(cfgs, run_id, stop)
+        elif args.command == "router":
+            from common.components import run_router
+
+            run_router(cfgs, stop)
+        return 0
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, TimeoutError, RuntimeError, FileNotFoundError) as e:
+        print(f"coop {args.command}: error: {e}", file=sys.stderr, flush=True)
+        if os.environ.get("COOP_DEBUG"):
+            traceback.print_exc()
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,103 @@
+"""Entry points that run one component (or the two-process pair) until stopped, with sessions always closed."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from common.config import to_toml
+from common.envs import env_spec, make_env, reward_fn
+from common.transport import open_session
+
+
+def _spec_and_reward(cfgs: dict):
+    env = make_env(cfgs["env"].env, **cfgs["env"].env_options())
+    try:
+        return env_spec(env), reward_fn(env), env
+    except Exception:
+        env.close()
+        raise
+
+
+def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
+    """The replay server over Zenoh, until a Control 'stop' or `stop`."""
+    from replay_server.server import ReplayServer
+    from replay_server.service import ReplayService
+
+    spec, rfn, env = _spec_and_reward(cfgs)
+    service = ReplayService(spec, cfgs["replay"], rfn, seed=cfgs["run"].seed)
+    with open_session(cfgs["zenoh"]) as session:
+        server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
+        try:
+            print(f"[replay] run_id={run_id} serving (capacity {service.buffer.max_episodes * spec.horizon} transitions)", flush=True)
+            server.run(external_stop=stop)
+        finally:
+            server.close()
+            env.close()
+
+
+def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfgs["run"].run_id = run_id
+    cfgs["run"].run_dir = str(run_dir)
+    (run_dir / "config.toml").write_text(to_toml(cfgs))
+
+
+def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool = False) -> None:
+    """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly."""
+    from learner.batch_source import InProcessBatchSource, ZenohBatchSource
+    from learner.learner import Learner
+
+    spec, rfn, env = _spec_and_reward(cfgs)
+    env.close()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not (run_dir / "config.toml").exists():
+        write_run_config(cfgs, run_dir, run_id)
+    lc = cfgs["learner"]
+    with open_session(cfgs["zenoh"]) as session:
+        server = None
+        if with_replay:
+            from replay_server.server import ReplayServer
+            from replay_server.service import ReplayService
+
+            service = ReplayService(spec, cfgs["replay"], rfn, seed=cfgs["run"].seed)
+            server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
+            source = InProcessBatchSource(service, lc.batch_size)
+            stats_thread = threading.Thread(target=server.run, kwargs={"external_stop": stop}, daemon=True)
+            stats_thread.start()
+            status_fn = service.status
+        else:
+            source = ZenohBatchSource(session, run_id, lc.batch_size, cfgs["replay"].batches_per_reply, lc.prefetch)
+            status_fn = None
+        learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
+        try:
+            print(f"[learner] run_id={run_id} device={learner.device} run_dir={run_dir}", flush=True)
+            learner.run()
+        finally:
+            source.close()
+            learner.close()
+            if server is not None:
+                server.close()
+
+
+def run_actor(cfgs: dict, run_id: str, stop: threading.Event) -> None:
+    from actors.actor import ActorProcess
+
+    with open_session(cfgs["zenoh"]) as session:
+        actor = ActorProcess(cfgs, session, run_id, stop)
+        try:
+            actor.run()
+        finally:
+            actor.publish_stats()
+            actor.close()
+
+
+def run_router(cfgs: dict, stop: threading.Event) -> None:
+    z = cfgs["zenoh"]
+    z.mode = "router"
+    if not z.listen:
+        z.listen = ["tcp/0.0.0.0:7447"]
+    with open_session(z):
+        print(f"[router] listening on {', '.join(z.listen)}", flush=True)
+        while not stop.wait(0.5):
+            pass

@@ -1,0 +1,61 @@
+"""Deterministic evaluation episodes, shared by the learner's periodic evaluation and `coop eval`."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class EvalResult:
+    episodes: int
+    successes: int
+    mean_return: float
+    frames: list = field(default_factory=list)
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.episodes if self.episodes else float("nan")
+
+    def wilson_interval(self, z: float = 1.96) -> tuple[float, float]:
+        """95% Wilson score interval of the success rate."""
+        n = self.episodes
+        if n == 0:
+            return (float("nan"), float("nan"))
+        p = self.successes / n
+        denom = 1 + z * z / n
+        centre = (p + z * z / (2 * n)) / denom
+        half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+        return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def run_episodes(
+    env, policy: PolicyFn | None, episodes: int, seed: int, render: bool = False, rng: np.random.Generator | None = None
+) -> EvalResult:
+    """Run `episodes` episodes; `policy=None` acts uniformly at random. Success is ``info["is_success"]`` at the
+    episode's last step."""
+    rng = rng or np.random.default_rng(seed)
+    successes, returns, frames = 0, [], []
+    for i in range(episodes):
+        ob, _ = env.reset(seed=seed + i)
+        total, info, done = 0.0, {}, False
+        if render:
+            frames.append(env.render())
+        while not done:
+            if policy is None:
+                a = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+            else:
+                a = policy(ob["observation"][None], ob["desired_goal"][None])[0]
+            ob, r, terminated, truncated, info = env.step(a)
+            total += float(r)
+            done = terminated or truncated
+            if render:
+                frames.append(env.render())
+        successes += int(bool(info.get("is_success", 0.0)))
+        returns.append(total)
+    return EvalResult(episodes, successes, float(np.mean(returns)) if returns else float("nan"), frames)

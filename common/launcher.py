@@ -1,0 +1,153 @@
+"""`coop train`: the whole job on one machine, as separate OS processes over Zenoh on loopback.
+
+The replay server (or, with --two-process, the replay server + learner pair) listens on a free loopback port; the
+learner and actors connect to it as peers. The launcher waits for the learner to finish (it stops everyone with a
+Control message at the end of the budget), then gives the others a bounded grace period before SIGTERM / SIGKILL.
+Ctrl-C or SIGTERM to the launcher stops every child the same way. No process is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from common.components import write_run_config
+from common.transport import free_tcp_port
+
+GRACE_S = 15.0
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    # One BLAS/OpenMP thread per process: the processes themselves are the parallelism.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+
+
+class Child:
+    def __init__(self, name: str, argv: list[str], log_path: Path, inherit_stdout: bool) -> None:
+        self.name = name
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        out = None if inherit_stdout else self._log
+        self.proc = subprocess.Popen(argv, stdout=out, stderr=self._log if not inherit_stdout else None, env=_child_env(),
+                                     start_new_session=True)
+
+    def poll(self) -> int | None:
+        return self.proc.poll()
+
+    def terminate(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def tail(self, n: int = 20) -> str:
+        self._log.flush()
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+    def close(self) -> None:
+        self._log.close()
+
+
+def train(cfgs: dict, stop: threading.Event) -> int:
+    run = cfgs["run"]
+    run_id = run.run_id or new_run_id()
+    run_dir = Path(run.run_dir or os.path.join("runs", run_id))
+    port = free_tcp_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    cfgs["zenoh"].listen, cfgs["zenoh"].connect = [], []
+    write_run_config(cfgs, run_dir, run_id)
+    (run_dir / "logs").mkdir(exist_ok=True)
+    cfg_path = str(run_dir / "config.toml")
+    base = [sys.executable, "-m", "common.cli"]
+    common_flags = ["--config", cfg_path, "--run-id", run_id, "--run-dir", str(run_dir)]
+    n_actors = 1 if run.two_process else run.actors
+    mode = "two-process" if run.two_process else f"{n_actors} actor(s)"
+    print(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub}", flush=True)
+
+    children: list[Child] = []
+    logs = run_dir / "logs"
+    if run.two_process:
+        learner = Child("learner", base + ["learner", "--with-replay", *common_flags, "--listen", hub], logs / "learner.log", True)
+        children.append(learner)
+    else:
+        children.append(Child("replay", base + ["replay", *common_flags, "--listen", hub], logs / "replay.log", False))
+        learner = Child("learner", base + ["learner", *common_flags, "--connect", hub], logs / "learner.log", True)
+        children.append(learner)
+    for i in range(n_actors):
+        argv = base + ["actor", *common_flags, "--connect", hub, "--actor-id", str(i)]
+        children.append(Child(f"actor{i}", argv, logs / f"actor{i}.log", False))
+
+    rc = 0
+    try:
+        while True:
+            if stop.is_set():
+                print("[coop] interrupted: stopping all components", flush=True)
+                rc = 130
+                break
+            lrc = learner.poll()
+            if lrc is not None:
+                rc = lrc
+                if lrc != 0:
+                    print(f"[coop] learner exited with {lrc}", file=sys.stderr, flush=True)
+                break
+            dead = [c for c in children if c is not learner and c.poll() not in (None, 0)]
+            if dead:
+                for c in dead:
+                    print(f"[coop] {c.name} exited with {c.poll()}:\n{c.tail()}", file=sys.stderr, flush=True)
+                rc = 1
+                break
+            stop.wait(0.2)
+    finally:
+        _shutdown(children, graceful=(rc == 0))
+        for c in children:
+            c.close()
+    if rc == 0:
+        print(f"[coop] done: {run_dir / 'metrics.csv'}", flush=True)
+    return rc
+
+
+def _shutdown(children: list[Child], graceful: bool) -> None:
+    """Let children exit on their own (they got Control 'stop'), then SIGTERM, then SIGKILL: bounded throughout."""
+    deadline = time.monotonic() + (GRACE_S if graceful else 0.0)
+    for c in children:
+        c.wait(max(0.0, deadline - time.monotonic()))
+    for c in children:
+        c.terminate()
+    deadline = time.monotonic() + GRACE_S
+    for c in children:
+        c.wait(max(0.0, deadline - time.monotonic()))
+    for c in children:
+        if c.poll() is None:
+            c.kill()
+            c.wait(5.0)

@@ -1,0 +1,429 @@
+"""robosuite Lift and TwoArmLift as goal-conditioned gymnasium environments (Fetch-style, for HER).
+
+`make_robosuite_env("Lift" | "TwoArmLift", ...)` returns a `RobosuiteGoalEnv`: dict observations (``observation``,
+``achieved_goal``, ``desired_goal``, all float32), a Box action in [-1, 1], sparse -1/0 rewards from the vectorised
+`compute_reward`, fixed-length episodes (``truncated`` at `horizon`, never ``terminated``).
+
+Goals (distance threshold 0.05 m, success = strictly closer than the threshold):
+
+* Lift: ``achieved_goal`` = cube centre (3-D). ``desired_goal`` = a target for the cube, x, y uniform in the table
+  centre +- 0.15 m; with probability 0.5 on the table (cube resting height), else 0 to 0.20 m above it (like Fetch
+  PickAndPlace). Goals closer than the threshold to the initial cube are resampled.
+* TwoArmLift: ``achieved_goal`` = both pot handles' positions (6-D, handle0 then handle1; handle ``i`` is arm ``i``'s).
+  ``desired_goal`` = the handles' positions at reset, both raised by the same height drawn from U(0.15, 0.25) m.
+  Success needs *each* handle within the threshold of its target, so a one-armed (tilting) lift never reaches it;
+  success implies the pot was lifted level by about 0.10 m or more (which is also robosuite's own success test).
+
+robosuite's `_check_success()` is reported as ``info["robosuite_success"]``. See docs/robosuite.md.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec as GymEnvSpec
+
+TASKS = ("Lift", "TwoArmLift")
+CONTROLLERS = ("osc_position", "osc_pose")
+DEFAULT_HORIZON = {"Lift": 50, "TwoArmLift": 100}
+DEFAULT_ROBOTS = {"Lift": ["Panda"], "TwoArmLift": ["Panda", "Panda"]}
+DISTANCE_THRESHOLD = 0.05
+LIFT_GOAL_XY_RANGE = 0.15
+LIFT_GOAL_Z_MAX = 0.20
+LIFT_GOAL_AIR_PROB = 0.5
+TWOARM_LIFT_HEIGHT = (0.15, 0.25)
+RENDER_DEFAULTS = {"render_camera": "frontview", "render_width": 256, "render_height": 256}
+
+
+@dataclass(frozen=True)
+class GoalConfig:
+    """Goal sampling and success parameters (keyword options of `make_robosuite_env`)."""
+
+    distance_threshold: float = DISTANCE_THRESHOLD
+    goal_xy_range: float = LIFT_GOAL_XY_RANGE  # Lift: half-width of the x, y target square around the table centre
+    goal_z_max: float = LIFT_GOAL_Z_MAX  # Lift: highest in-air target above the cube's resting height
+    goal_air_prob: float = LIFT_GOAL_AIR_PROB  # Lift: probability that the target is in the air
+    lift_height: tuple[float, float] = TWOARM_LIFT_HEIGHT  # TwoArmLift: range of the handles' target rise
+
+
+def controller_configs(controller: str, robots: list[str]) -> list[dict]:
+    """robosuite 1.5 composite (BASIC) controller configs, one per robot: the robot's default composite config with
+    every arm driven by the `controller` part controller (OSC_POSITION: 3-D delta position, OSC_POSE: 6-D delta pose)
+    plus a 1-D GRIP gripper."""
+    from robosuite.controllers import load_part_controller_config
+    from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
+    from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
+
+    name = controller.lower()
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller: unknown {controller!r} (known: {', '.join(CONTROLLERS)})")
+    part = load_part_controller_config(default_controller=name.upper())
+    configs = []
+    for robot in robots:
+        if robot not in REGISTERED_ROBOTS:
+            raise ValueError(f"robots: unknown robot {robot!r}")
+        configs.append(refactor_composite_controller_config(copy.deepcopy(part), robot, REGISTERED_ROBOTS[robot].arms))
+    return configs
+
+
+def _goal_site_class(base: type, n_sites: int) -> type:
+    """A subclass of a robosuite task whose model has `n_sites` visual-only goal markers (no physics effect)."""
+    from robosuite.utils.mjcf_utils import new_site
+
+    def _load_model(self) -> None:
+        base._load_model(self)
+        for i in range(n_sites):
+            site = new_site(name=f"coop_goal{i}", rgba=(0.1, 0.9, 0.1, 0.5), size=(0.02,), type="sphere")
+            self.model.worldbody.append(site)
+
+    return type(f"CoopGoal{base.__name__}", (base,), {"_load_model": _load_model})
+
+
+_TASK_CLASSES: dict[str, type] = {}
+
+
+def _task_class(task: str) -> type:
+    if task not in _TASK_CLASSES:
+        from robosuite.environments.manipulation.lift import Lift
+        from robosuite.environments.manipulation.two_arm_lift import TwoArmLift
+
+        base = {"Lift": Lift, "TwoArmLift": TwoArmLift}[task]
+        _TASK_CLASSES[task] = _goal_site_class(base, 1 if task == "Lift" else 2)
+    return _TASK_CLASSES[task]
+
+
+class RobosuiteGoalEnv(gym.Env):
+    """A robosuite Lift / TwoArmLift task as a goal environment. Build it with `make_robosuite_env`.
+
+    Attributes: `task`, `horizon` (episode length in steps), `distance_threshold`, `action_slices` (one `slice` of the
+    action vector per arm, arm order), `held_arms`, `n_arms`, `robosuite_env` (the underlying robosuite env) and
+    `observation_layout()` (the (name, slice) list of the flat observation vector).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        task: str,
+        rs_env: Any,
+        *,
+        horizon: int,
+        held_arms: tuple[int, ...] = (),
+        goal: GoalConfig | None = None,
+        render_mode: str | None = None,
+        render_camera: str = "frontview",
+        render_width: int = 256,
+        render_height: int = 256,
+        seed: int | None = None,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: unsupported {render_mode!r} (only 'rgb_array')")
+        self.task = task
+        self.robosuite_env = rs_env
+        self.horizon = int(horizon)
+        self.goal_config = goal or GoalConfig()
+        self.distance_threshold = float(self.goal_config.distance_threshold)
+        self.render_mode = render_mode
+        self._render_args = (render_camera, int(render_width), int(render_height))
+        self.metadata = {**self.metadata, "render_fps": int(rs_env.control_freq)}
+        self._m = rs_env.sim.model._model
+        self._d = rs_env.sim.data._data
+
+        # robosuite's observables are not used (observations are read from the sim after each step): disable them.
+        for name in list(rs_env._observables):
+            rs_env.modify_observable(name, "enabled", False)
+
+        self._arms = [(robot, arm) for robot in rs_env.robots for arm in robot.arms]
+        self.n_arms = len(self._arms)
+        self._setup_actions()
+        bad = [i for i in held_arms if not 0 <= int(i) < self.n_arms]
+        if bad:
+            raise ValueError(f"held_arms: {bad} out of range (this task has {self.n_arms} arms)")
+        self.held_arms = tuple(sorted({int(i) for i in held_arms}))
+        self._held_mask = np.zeros(self.action_space.shape[0], dtype=bool)
+        for i in self.held_arms:
+            self._held_mask[self.action_slices[i]] = True
+
+        self._setup_references()
+        self._goal = np.zeros(self._goal_dim, dtype=np.float32)
+        self._t = 0
+        self._needs_reset = True
+        if seed is not None:
+            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
+        obs = self._observation_vector()
+        self._layout = self._build_layout()
+        assert sum(s.stop - s.start for _, s in self._layout) == obs.shape[0]
+        box = spaces.Box(-np.inf, np.inf, shape=obs.shape, dtype=np.float32)
+        goal_box = spaces.Box(-np.inf, np.inf, shape=(self._goal_dim,), dtype=np.float32)
+        self.observation_space = spaces.Dict(
+            {"observation": box, "achieved_goal": goal_box, "desired_goal": copy.deepcopy(goal_box)}
+        )
+
+    # ----------------------------------------------------------------------------------------------------- setup
+    def _setup_actions(self) -> None:
+        """Our action = per arm [arm controller dims, gripper dims], arms in order; `_rs_index` maps it to
+        robosuite's action vector (robots in order, each in its composite controller's part order)."""
+        rs_index: list[int] = []
+        self.action_slices: list[slice] = []
+        self.arm_names: list[str] = []
+        offset = 0
+        for robot_index, robot in enumerate(self.robosuite_env.robots):
+            split = robot.composite_controller._action_split_indexes
+            parts = {robot_arm: [] for robot_arm in robot.arms}
+            for part, (lo, hi) in split.items():
+                owner = part[: -len("_gripper")] if part.endswith("_gripper") else part
+                if owner not in parts:
+                    if hi > lo:
+                        raise ValueError(f"robots: {robot.name} has a controlled part {part!r}; only fixed-base arms")
+                    continue
+                parts[owner].extend(range(offset + lo, offset + hi))
+            for robot_arm in robot.arms:
+                start = len(rs_index)
+                rs_index.extend(parts[robot_arm])
+                self.action_slices.append(slice(start, len(rs_index)))
+                self.arm_names.append(f"robot{robot_index}_{robot_arm}")
+            offset += robot.action_dim
+        assert sorted(rs_index) == list(range(self.robosuite_env.action_dim))
+        self._rs_index = np.asarray(rs_index)
+        self._rs_order = np.argsort(self._rs_index)  # our vector -> robosuite vector: ours[_rs_order]
+        n = len(rs_index)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(n,), dtype=np.float32)
+
+    def _setup_references(self) -> None:
+        env, m = self.robosuite_env, self._m
+        self._arm_refs = []
+        for robot, arm in self._arms:
+            joints = robot._ref_joints_indexes_dict[arm]
+            gripper = robot._ref_joints_indexes_dict.get(robot.get_gripper_name(arm), [])
+            self._arm_refs.append(
+                {
+                    "qpos": np.array([m.jnt_qposadr[j] for j in joints]),
+                    "qvel": np.array([m.jnt_dofadr[j] for j in joints]),
+                    "gqpos": np.array([m.jnt_qposadr[j] for j in gripper], dtype=int),
+                    "gqvel": np.array([m.jnt_dofadr[j] for j in gripper], dtype=int),
+                    "site": int(robot.eef_site_id[arm]),
+                }
+            )
+        self._goal_site_ids = []
+        if self.task == "Lift":
+            self._body_id = int(env.cube_body_id)
+            self._point_sites: list[int] = []
+            self._goal_dim = 3
+        else:
+            self._body_id = int(env.pot_body_id)
+            self._point_sites = [int(env.handle0_site_id), int(env.handle1_site_id)]
+            self._goal_dim = 6
+        n_goal_sites = self._goal_dim // 3
+        self._goal_site_ids = [int(env.sim.model.site_name2id(f"coop_goal{i}")) for i in range(n_goal_sites)]
+        self._vel = np.zeros(6)
+
+    def _build_layout(self) -> list[tuple[str, slice]]:
+        sizes: list[tuple[str, int]] = []
+        for i, ref in enumerate(self._arm_refs):
+            nj, ng = len(ref["qpos"]), len(ref["gqpos"])
+            target = "cube" if self.task == "Lift" else f"handle{i}"
+            for name, size in (
+                ("joint_pos_sin", nj),
+                ("joint_pos_cos", nj),
+                ("joint_vel", nj),
+                ("eef_pos", 3),
+                ("eef_rot6", 6),
+                ("eef_linvel", 3),
+                ("gripper_qpos", ng),
+                ("gripper_qvel", ng),
+                (f"eef_to_{target}", 3),
+            ):
+                sizes.append((f"arm{i}/{name}", size))
+        obj = "cube" if self.task == "Lift" else "pot"
+        for name, size in (("pos", 3), ("rot6", 6), ("linvel", 3), ("angvel", 3)):
+            sizes.append((f"{obj}/{name}", size))
+        for i in range(len(self._point_sites)):
+            sizes.append((f"handle{i}/pos", 3))
+        layout, start = [], 0
+        for name, size in sizes:
+            layout.append((name, slice(start, start + size)))
+            start += size
+        return layout
+
+    def observation_layout(self) -> list[tuple[str, slice]]:
+        """The flat ``observation`` vector as (name, slice) pairs in order. Per arm ``arm{i}/``: joint_pos_sin,
+        joint_pos_cos, joint_vel (rad/s), eef_pos (world, m), eef_rot6 (first two columns of the eef rotation
+        matrix), eef_linvel (m/s), gripper_qpos, gripper_qvel, eef_to_<target> (target minus eef position; target =
+        the cube for Lift, the arm's own handle for TwoArmLift). Then the object (``cube/`` or ``pot/``): pos, rot6,
+        linvel, angvel (world frame), and for TwoArmLift ``handle0/pos``, ``handle1/pos``."""
+        return list(self._layout)
+
+    # ----------------------------------------------------------------------------------------------------- state
+    def _achieved_goal(self) -> np.ndarray:
+        d = self._d
+        if self.task == "Lift":
+            return d.xpos[self._body_id].astype(np.float32)
+        return np.concatenate([d.site_xpos[s] for s in self._point_sites]).astype(np.float32)
+
+    def _observation_vector(self) -> np.ndarray:
+        m, d, vel = self._m, self._d, self._vel
+        parts: list[np.ndarray] = []
+        obj_pos = d.xpos[self._body_id]
+        for i, ref in enumerate(self._arm_refs):
+            q = d.qpos[ref["qpos"]]
+            eef = d.site_xpos[ref["site"]]
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, ref["site"], vel, 0)
+            target = obj_pos if self.task == "Lift" else d.site_xpos[self._point_sites[i]]
+            parts += [
+                np.sin(q),
+                np.cos(q),
+                d.qvel[ref["qvel"]],
+                eef,
+                d.site_xmat[ref["site"]].reshape(3, 3)[:, :2].ravel(),
+                vel[3:].copy(),
+                d.qpos[ref["gqpos"]],
+                d.qvel[ref["gqvel"]],
+                target - eef,
+            ]
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, self._body_id, vel, 0)
+        parts += [obj_pos, d.xmat[self._body_id].reshape(3, 3)[:, :2].ravel(), vel[3:].copy(), vel[:3].copy()]
+        parts += [d.site_xpos[s] for s in self._point_sites]
+        return np.concatenate(parts).astype(np.float32)
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        return {
+            "observation": self._observation_vector(),
+            "achieved_goal": self._achieved_goal(),
+            "desired_goal": self._goal.copy(),
+        }
+
+    def _sample_goal(self, achieved: np.ndarray) -> np.ndarray:
+        rng, cfg, env = self.np_random, self.goal_config, self.robosuite_env
+        if self.task == "TwoArmLift":
+            rise = rng.uniform(*cfg.lift_height)
+            return (achieved.astype(np.float64) + np.tile([0.0, 0.0, rise], 2)).astype(np.float32)
+        table = np.asarray(env.model.mujoco_arena.table_offset, dtype=np.float64)
+        rest_z = table[2] + float(env.cube.size[2])
+        for _ in range(100):
+            goal = np.empty(3)
+            goal[:2] = table[:2] + rng.uniform(-cfg.goal_xy_range, cfg.goal_xy_range, size=2)
+            goal[2] = rest_z + (rng.uniform(0.0, cfg.goal_z_max) if rng.uniform() < cfg.goal_air_prob else 0.0)
+            if np.linalg.norm(goal - achieved) >= self.distance_threshold:
+                break
+        return goal.astype(np.float32)
+
+    # ------------------------------------------------------------------------------------------------ gym API
+    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any = None) -> np.ndarray:
+        """Sparse reward, vectorised over leading dims: 0.0 where every goal point (3-D block) is strictly within
+        `distance_threshold` of its target, else -1.0. Returns float32 of the batch shape (0-d for one goal)."""
+        ag = np.asarray(achieved_goal, dtype=np.float64)
+        g = np.asarray(desired_goal, dtype=np.float64)
+        diff = (ag - g).reshape(*np.broadcast_shapes(ag.shape, g.shape)[:-1], -1, 3)
+        success = np.all(np.linalg.norm(diff, axis=-1) < self.distance_threshold, axis=-1)
+        return success.astype(np.float32) - np.float32(1.0)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        env = self.robosuite_env
+        if seed is not None:  # reseed robosuite's generator in place (its samplers and robots hold references)
+            env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        env.reset()
+        self._t = 0
+        self._needs_reset = False
+        self._goal = self._sample_goal(self._achieved_goal())
+        for i, site in enumerate(self._goal_site_ids):
+            self._m.site_pos[site] = self._goal[3 * i : 3 * i + 3]
+        env.sim.forward()
+        obs = self._get_obs()
+        return obs, self._info(obs)
+
+    def step(self, action: Any):
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset()")
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_space.shape), -1.0, 1.0)
+        a[self._held_mask] = 0.0
+        env = self.robosuite_env
+        env.step(a[self._rs_order])
+        env.sim.forward()  # lite_physics leaves kinematics one substep stale; refresh positions and velocities
+        self._t += 1
+        obs = self._get_obs()
+        info = self._info(obs)
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        return obs, reward, False, self._t >= self.horizon, info
+
+    def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
+        r = self.compute_reward(obs["achieved_goal"], obs["desired_goal"], None)
+        return {"is_success": float(r == 0), "robosuite_success": bool(self.robosuite_env._check_success())}
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        camera, width, height = self._render_args
+        frame = self.robosuite_env.sim.render(camera_name=camera, width=width, height=height)
+        return np.ascontiguousarray(frame[::-1], dtype=np.uint8)
+
+    def close(self) -> None:
+        self.robosuite_env.close()
+
+
+def make_robosuite_env(
+    task: str,
+    *,
+    robots: list[str] | None = None,
+    controller: str = "osc_position",
+    control_freq: int = 20,
+    horizon: int | None = None,
+    held_arms: tuple[int, ...] = (),
+    seed: int | None = None,
+    render_mode: str | None = None,
+    **extra: Any,
+) -> RobosuiteGoalEnv:
+    """Build robosuite `task` ("Lift" or "TwoArmLift") as a goal environment (see the module docstring).
+
+    `robots`: robosuite robot names (default one Panda for Lift, two Pandas "opposed" for TwoArmLift). `controller`:
+    "osc_position" (per arm dx, dy, dz, grip: 4-D, like Fetch) or "osc_pose" (dx, dy, dz, dax, day, daz, grip: 7-D).
+    `horizon`: episode length in steps (default 50 for Lift, 100 for TwoArmLift, at `control_freq` 20 Hz: 2.5 s and
+    5 s). `held_arms`: arm indices whose action slice is forced to zero (the arm holds still; single-arm mode).
+    `render_mode="rgb_array"`: `render()` returns an HxWx3 uint8 frame (keywords render_camera, render_width,
+    render_height). Goal keywords: those of `GoalConfig`. Any other keyword goes to `robosuite.make`.
+    """
+    if task not in TASKS:
+        raise ValueError(f"robosuite: unknown task {task!r} (known: {', '.join(TASKS)})")
+    import robosuite  # noqa: F401  (import here: robosuite logs warnings and picks a GL backend at import)
+
+    robots = list(robots) if robots else list(DEFAULT_ROBOTS[task])
+    horizon = int(horizon) if horizon else DEFAULT_HORIZON[task]
+    if horizon <= 0:
+        raise ValueError(f"horizon: must be positive, got {horizon}")
+    goal_keys = set(GoalConfig.__dataclass_fields__)
+    goal = GoalConfig(**{k: extra.pop(k) for k in list(extra) if k in goal_keys})
+    render = {k: extra.pop(k, v) for k, v in RENDER_DEFAULTS.items()}
+    kwargs: dict[str, Any] = dict(
+        robots=robots,
+        controller_configs=controller_configs(controller, robots),
+        control_freq=control_freq,
+        horizon=horizon,
+        ignore_done=True,
+        hard_reset=False,
+        has_renderer=False,
+        has_offscreen_renderer=render_mode == "rgb_array",
+        use_camera_obs=False,
+        use_object_obs=True,
+        reward_shaping=False,
+        seed=seed,
+    )
+    kwargs.update(extra)
+    rs_env = _task_class(task)(**kwargs)
+    env = RobosuiteGoalEnv(
+        task, rs_env, horizon=horizon, held_arms=tuple(held_arms), goal=goal, render_mode=render_mode, seed=seed,
+        **render,
+    )
+    env.spec = GymEnvSpec(
+        id=f"robosuite:{task}",
+        entry_point="common.robosuite_envs:make_robosuite_env",
+        max_episode_steps=horizon,
+        kwargs={"task": task, "robots": robots, "controller": controller, "control_freq": control_freq,
+                "horizon": horizon, "held_arms": tuple(held_arms)},
+    )
+    return env

@@ -1,0 +1,106 @@
+"""Where the learner's batches come from: the interface, an in-process source and a Zenoh source with prefetch.
+
+Call loop: ``batch, status = source.next_batch(timeout)``; ``None`` means nothing arrived in time (the rate limiter
+is holding sampling back, or no replay server is up yet).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from typing import Protocol
+
+import zenoh
+
+from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
+from replay_server.service import ReplayService
+
+Batch = dict  # name -> np.ndarray [B, ...] for name in BATCH_FIELDS
+
+
+class BatchSource(Protocol):
+    def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None: ...
+
+    def close(self) -> None: ...
+
+
+def _split(batches: Batches) -> list[tuple[Batch, ReplayStatus]]:
+    n = batches.rewards.shape[0]
+    return [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status) for i in range(n)]
+
+
+class InProcessBatchSource:
+    """Samples straight from a `ReplayService` in the same process (two-process mode, tests, baselines)."""
+
+    def __init__(self, service: ReplayService, batch_size: int) -> None:
+        self.service = service
+        self.batch_size = batch_size
+
+    def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
+        b = self.service.sample(self.batch_size, 1, timeout=timeout)
+        return None if b is None else _split(b)[0]
+
+    def close(self) -> None:
+        pass
+
+
+class ZenohBatchSource:
+    """Keeps `prefetch` requests in flight to the replay server's queryable, so an update never waits on a round
+    trip; decoded batches wait in a bounded queue."""
+
+    def __init__(
+        self, session: zenoh.Session, run_id: str, batch_size: int, batches_per_reply: int = 2, prefetch: int = 2,
+        query_timeout_s: float = 5.0,
+    ) -> None:
+        self.session = session
+        self.key = key_sample(run_id)
+        self.request = BatchRequest(batch_size, batches_per_reply).encode()
+        self.query_timeout_s = query_timeout_s
+        self._ready: queue.Queue = queue.Queue(maxsize=max(2, prefetch * batches_per_reply))
+        self._stop = threading.Event()
+        self.bad_replies = 0
+        self.waits = 0
+        self._threads = [threading.Thread(target=self._fetch, name=f"prefetch-{i}", daemon=True) for i in range(prefetch)]
+        for t in self._threads:
+            t.start()
+
+    def _fetch(self) -> None:
+        while not self._stop.is_set():
+            got = False
+            try:
+                replies = self.session.get(self.key, payload=self.request, timeout=self.query_timeout_s)
+                for reply in replies:
+                    if reply.ok is not None:
+                        got = True
+                        try:
+                            parts = _split(Batches.decode(reply.ok.payload.to_bytes()))
+                        except MessageError:
+                            self.bad_replies += 1
+                            continue
+                        for part in parts:
+                            while not self._stop.is_set():
+                                try:
+                                    self._ready.put(part, timeout=0.2)
+                                    break
+                                except queue.Full:
+                                    continue
+                    else:
+                        got = True  # 'wait': the server already held the query for its rate-limit wait
+                        self.waits += 1
+            except zenoh.ZError:
+                if self._stop.is_set():
+                    return
+            if not got:
+                # No replay server answered (not up yet): back off instead of spinning.
+                self._stop.wait(0.05)
+
+    def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
+        try:
+            return self._ready.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=self.query_timeout_s + 1.0)

@@ -1,0 +1,102 @@
+"""DDPG: the losses and the target update as pure functions, and a small stateful agent around them.
+
+The math (baselines' HER defaults):
+  y        = clip(r + gamma * Q'(s', pi'(s')), -1 / (1 - gamma), 0)         (sparse -1 / 0 rewards, no terminals)
+  L_critic = mean((Q(s, a) - y)^2)
+  L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2)
+  target   = polyak * target + (1 - polyak) * online
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from common.config import LearnerConfig
+from learner.networks import Actor, Critic
+
+
+def td_target(rewards: torch.Tensor, q_next: torch.Tensor, gamma: float, clip_return: float | None) -> torch.Tensor:
+    y = rewards + gamma * q_next
+    if clip_return is not None:
+        y = torch.clamp(y, -clip_return, 0.0)
+    return y
+
+
+def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return torch.mean(torch.square(q - target))
+
+
+def actor_loss(q_pi: torch.Tensor, pi: torch.Tensor, action_l2: float, max_action: float) -> torch.Tensor:
+    return -torch.mean(q_pi) + action_l2 * torch.mean(torch.square(pi / max_action))
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, online: nn.Module, polyak: float) -> None:
+    for tp, p in zip(target.parameters(), online.parameters(), strict=True):
+        tp.mul_(polyak).add_(p, alpha=1.0 - polyak)
+
+
+@dataclass
+class UpdateResult:
+    critic_loss: float
+    actor_loss: float
+    q_mean: float
+
+
+class DDPG:
+    """Networks, target networks and optimisers; `update` takes normalised tensors."""
+
+    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, max_action: float, cfg: LearnerConfig, device: torch.device):
+        self.cfg = cfg
+        self.device = device
+        self.max_action = max_action
+        self.actor = Actor(obs_dim, goal_dim, act_dim, cfg.hidden, cfg.layers, max_action).to(device)
+        self.critic = Critic(obs_dim, goal_dim, act_dim, cfg.hidden, cfg.layers, max_action).to(device)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic_target = copy.deepcopy(self.critic)
+        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.clip_return = 1.0 / (1.0 - cfg.gamma)
+
+    def update(
+        self, obs_goal: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs_goal: torch.Tensor
+    ) -> UpdateResult:
+        with torch.no_grad():
+            q_next = self.critic_target(next_obs_goal, self.actor_target(next_obs_goal))
+            y = td_target(rewards, q_next, self.cfg.gamma, self.clip_return)
+        q = self.critic(obs_goal, actions)
+        lc = critic_loss(q, y)
+        self.critic_opt.zero_grad(set_to_none=True)
+        lc.backward()
+        self.critic_opt.step()
+
+        pi = self.actor(obs_goal)
+        la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action)
+        self.actor_opt.zero_grad(set_to_none=True)
+        la.backward()
+        self.actor_opt.step()
+        return UpdateResult(float(lc.detach()), float(la.detach()), float(q.detach().mean()))
+
+    def update_targets(self) -> None:
+        soft_update(self.actor_target, self.actor, self.cfg.polyak)
+        soft_update(self.critic_target, self.critic, self.cfg.polyak)
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+            getattr(self, name).load_state_dict(d[name])

@@ -1,0 +1,396 @@
+"""The learner: pulls HER batches, trains DDPG, broadcasts weights, evaluates, writes metrics and checkpoints.
+
+Call loop::
+
+    publish weights (version 1)
+    until the replay server reports total_env_steps:
+        batch = source.next_batch()        # prefetched, never a round trip
+        update normaliser from the batch; one DDPG update
+        every target_update_every updates: average the target networks
+        every publish_every updates: publish Weights (actor + normaliser statistics, policy_version += 1)
+        every eval_every env steps: evaluate a snapshot of the policy in a background thread
+    final evaluation, final metrics row, checkpoint, Control('stop') to every component
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zenoh
+
+from common.envs import EnvSpec, make_env
+from common.evaluation import EvalResult, run_episodes
+from common.messages import (
+    Control,
+    ReplayStatus,
+    Stats,
+    Weights,
+    key_alive,
+    key_alive_all,
+    key_control,
+    key_stats,
+    key_weights,
+)
+from common.normalizer import Normalizer, normalize
+from common.policy import NumpyPolicy
+from learner.batch_source import BatchSource
+from learner.ddpg import DDPG
+from learner.metrics import MetricsWriter
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device: {name} requested but torch finds no CUDA device")
+    return torch.device(name)
+
+
+class ActorsAlive:
+    """Counts actors' liveliness tokens."""
+
+    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+        self._alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._sub = session.liveliness().declare_subscriber(key_alive_all(run_id, "actor"), self._on, history=True)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(str(sample.key_expr))
+            else:
+                self._alive.discard(str(sample.key_expr))
+
+    @property
+    def count(self) -> int:
+        with self._lock:
+            return len(self._alive)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@dataclass
+class _EvalJob:
+    env_steps: int
+    policy_version: int
+    weights: Weights
+    seed: int
+
+
+class Evaluator:
+    """Runs deterministic evaluation episodes on a policy snapshot in a background thread."""
+
+    def __init__(self, env_id: str, env_options: dict, episodes: int, seed: int) -> None:
+        self.env_id, self.env_options, self.episodes, self.seed = env_id, env_options, episodes, seed
+        self._env = None
+        self._jobs: queue.Queue = queue.Queue(maxsize=1)
+        self.results: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._loop, name="evaluator", daemon=True)
+        self._thread.start()
+
+    def _ensure_env(self):
+        if self._env is None:
+            self._env = make_env(self.env_id, **self.env_options)
+        return self._env
+
+    def evaluate_now(self, weights: Weights, seed: int) -> EvalResult:
+        return run_episodes(self._ensure_env(), NumpyPolicy(weights), self.episodes, seed=seed)
+
+    def submit(self, job: _EvalJob) -> bool:
+        try:
+            self._jobs.put_nowait(job)
+            return True
+        except queue.Full:
+            return False  # the previous evaluation is still running: skip this one
+
+    def busy(self) -> bool:
+        return self._jobs.unfinished_tasks > 0
+
+    def _loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                self._jobs.task_done()
+                return
+            try:
+                self.results.put((job, self.evaluate_now(job.weights, job.seed)))
+            finally:
+                self._jobs.task_done()
+
+    def wait_idle(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while self.busy() and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        try:
+            self._jobs.put(None, timeout=5.0)
+        except queue.Full:
+            pass
+        self._thread.join(timeout=10.0)
+        if self._env is not None:
+            self._env.close()
+
+
+class Learner:
+    def __init__(
+        self,
+        cfgs: dict,
+        spec: EnvSpec,
+        source: BatchSource,
+        session: zenoh.Session,
+        run_id: str,
+        run_dir: Path,
+        stop: threading.Event,
+        replay_status_fn=None,
+    ) -> None:
+        self.run_cfg, self.env_cfg, self.cfg = cfgs["run"], cfgs["env"], cfgs["learner"]
+        self.spec = spec
+        self.source = source
+        self.session = session
+        self.run_id = run_id
+        self.run_dir = Path(run_dir)
+        self.stop = stop
+        self.replay_status_fn = replay_status_fn
+        torch.set_num_threads(self.cfg.torch_threads)
+        self.device = resolve_device(self.cfg.device)
+        self.agent = DDPG(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_action, self.cfg, self.device)
+        self.o_norm = Normalizer(spec.obs_dim, self.cfg.norm_eps, self.cfg.clip_range)
+        self.g_norm = Normalizer(spec.goal_dim, self.cfg.norm_eps, self.cfg.clip_range)
+        self.updates = 0
+        self.policy_version = 0
+        self.status = ReplayStatus()
+        self.start_wall = time.monotonic()
+        self.elapsed_offset = 0.0
+        self._losses: list[tuple[float, float, float]] = []
+        self.last_eval_success = float("nan")
+        (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+        if self.cfg.resume:
+            self._load(self.run_dir / "checkpoints" / "latest.pt")
+        self._weights_pub = session.declare_publisher(key_weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._stats_pub = session.declare_publisher(key_stats(run_id, "learner"))
+        self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
+        self.actors = ActorsAlive(session, run_id)
+        self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes, self.run_cfg.seed + 10_000)
+        self.metrics = MetricsWriter(self.run_dir)
+
+    # ------------------------------------------------------------------ weights
+    def current_weights(self) -> Weights:
+        return Weights(
+            policy_version=self.policy_version,
+            layers=self.agent.actor.numpy_layers(),
+            obs_mean=self.o_norm.mean,
+            obs_std=self.o_norm.std,
+            goal_mean=self.g_norm.mean,
+            goal_std=self.g_norm.std,
+            max_action=self.spec.max_action,
+            clip_obs=self.cfg.clip_obs,
+            clip_range=self.cfg.clip_range,
+        )
+
+    def publish_weights(self) -> Weights:
+        self.policy_version += 1
+        w = self.current_weights()
+        self._weights_pub.put(w.encode())
+        return w
+
+    # ------------------------------------------------------------------ one update
+    def _inputs(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        c = self.cfg.clip_obs
+        o = normalize(np.clip(obs, -c, c), self.o_norm.mean, self.o_norm.std, self.cfg.clip_range)
+        g = normalize(np.clip(goal, -c, c), self.g_norm.mean, self.g_norm.std, self.cfg.clip_range)
+        return np.concatenate([o, g], axis=-1)
+
+    def train_step(self, batch: dict) -> None:
+        c = self.cfg.clip_obs
+        self.o_norm.update(np.clip(batch["obs"], -c, c))
+        self.g_norm.update(np.clip(batch["goal"], -c, c))
+        dev = self.device
+        og = torch.from_numpy(self._inputs(batch["obs"], batch["goal"])).to(dev)
+        nog = torch.from_numpy(self._inputs(batch["next_obs"], batch["goal"])).to(dev)
+        act = torch.from_numpy(np.ascontiguousarray(batch["actions"])).to(dev)
+        rew = torch.from_numpy(np.ascontiguousarray(batch["rewards"])).to(dev)
+        r = self.agent.update(og, act, rew, nog)
+        self._losses.append((r.critic_loss, r.actor_loss, r.q_mean))
+        self.updates += 1
+        if self.updates % self.cfg.target_update_every == 0:
+            self.agent.update_targets()
+        if self.updates % self.cfg.publish_every == 0:
+            self.publish_weights()
+
+    # ------------------------------------------------------------------ the loop
+    def wall_time(self) -> float:
+        return self.elapsed_offset + time.monotonic() - self.start_wall
+
+    def run(self) -> None:
+        run = self.run_cfg
+        self.publish_weights()
+        next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
+        last_row_t, last_row_steps, last_row_updates = time.monotonic(), self.status.env_steps, self.updates
+        next_log = time.monotonic() + run.log_every_s
+        next_stats = 0.0
+        while not self.stop.is_set():
+            got = self.source.next_batch(timeout=0.2)
+            if got is not None:
+                batch, self.status = got
+                self.train_step(batch)
+            elif self.replay_status_fn is not None:
+                self.status = self.replay_status_fn()
+            now = time.monotonic()
+            if self.status.env_steps >= next_eval and self.status.env_steps < run.total_env_steps:
+                self.evaluator.submit(
+                    _EvalJob(self.status.env_steps, self.policy_version, self.current_weights(), self._eval_seed())
+                )
+                next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
+            while not self.evaluator.results.empty():
+                job, res = self.evaluator.results.get()
+                last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates)
+            if now >= next_log:
+                last_row_t, last_row_steps, last_row_updates = self._row(self.status.env_steps, self.policy_version, None, last_row_t, last_row_steps, last_row_updates)
+                next_log = now + run.log_every_s
+            if now >= next_stats:
+                self._publish_stats()
+                next_stats = now + 1.0
+            if self.status.env_steps >= run.total_env_steps:
+                break
+        self.finish(last_row_t, last_row_steps, last_row_updates)
+
+    def _eval_seed(self) -> int:
+        return self.run_cfg.seed * 1_000_003 + 10_000 + self.status.env_steps
+
+    def finish(self, last_row_t: float, last_row_steps: int, last_row_updates: int) -> None:
+        """Final evaluation (synchronous), final row, checkpoint, then tell every component to stop."""
+        w = self.publish_weights()
+        self.evaluator.wait_idle(timeout=120.0)
+        while not self.evaluator.results.empty():
+            job, res = self.evaluator.results.get()
+            last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates)
+        res = self.evaluator.evaluate_now(w, self._eval_seed())
+        self._row(self.status.env_steps, self.policy_version, res, last_row_t, last_row_steps, last_row_updates, final=True)
+        self.save_checkpoint()
+        self._publish_stats()
+        self.session.put(key_control(self.run_id), Control("stop", "budget reached").encode())
+
+    def _row(self, env_steps, version, res: EvalResult | None, t0, steps0, updates0, final: bool = False):
+        now = time.monotonic()
+        dt = max(1e-9, now - t0)
+        losses = np.array(self._losses) if self._losses else np.full((1, 3), np.nan)
+        self._losses = []
+        row = {
+            "wall_time_s": round(self.wall_time(), 3),
+            "env_steps": env_steps,
+            "episodes": self.status.episodes,
+            "updates": self.updates,
+            "policy_version": version,
+            "eval_success": res.success_rate if res else None,
+            "train_success": self.status.train_success,
+            "critic_loss": float(np.nanmean(losses[:, 0])) if self._finite(losses[:, 0]) else None,
+            "actor_loss": float(np.nanmean(losses[:, 1])) if self._finite(losses[:, 1]) else None,
+            "q_mean": float(np.nanmean(losses[:, 2])) if self._finite(losses[:, 2]) else None,
+            "replay_size": self.status.size,
+            "env_steps_per_s": round((self.status.env_steps - steps0) / dt, 2),
+            "updates_per_s": round((self.updates - updates0) / dt, 2),
+            "actors_alive": self.actors.count,
+            "eval_return": res.mean_return if res else None,
+            "eval_episodes": res.episodes if res else None,
+            "replay_rejected": self.status.rejected,
+            "final": int(final),
+        }
+        if res is not None:
+            self.last_eval_success = res.success_rate
+        self.metrics.write(row)
+        self._print_progress(row)
+        if res is not None or final:
+            self.save_checkpoint(numbered=(self.updates // self.cfg.checkpoint_every) > getattr(self, "_last_numbered", -1))
+        return now, self.status.env_steps, self.updates
+
+    @staticmethod
+    def _finite(x: np.ndarray) -> bool:
+        return bool(np.isfinite(x).any())
+
+    def _print_progress(self, row: dict) -> None:
+        fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+        keys = ("wall_time_s", "env_steps", "updates", "policy_version", "eval_success", "train_success", "critic_loss",
+                "env_steps_per_s", "updates_per_s", "actors_alive", "final")
+        print(f"[learner] total_env_steps={self.run_cfg.total_env_steps} " + " ".join(f"{k}={fmt(row[k])}" for k in keys), flush=True)
+
+    def _publish_stats(self) -> None:
+        values = {
+            "updates": self.updates,
+            "policy_version": self.policy_version,
+            "env_steps": self.status.env_steps,
+            "total_env_steps": self.run_cfg.total_env_steps,
+            "eval_success": self.last_eval_success,
+            "wall_time_s": self.wall_time(),
+            "device": str(self.device),
+        }
+        self._stats_pub.put(Stats("learner", "0", values).encode())
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self, numbered: bool = False) -> Path:
+        state = {
+            "agent": self.agent.state_dict(),
+            "o_norm": self.o_norm.state_dict(),
+            "g_norm": self.g_norm.state_dict(),
+            "updates": self.updates,
+            "policy_version": self.policy_version,
+            "env_steps": self.status.env_steps,
+            "wall_time_s": self.wall_time(),
+            "spec": self.spec.__dict__,
+            "env": self.env_cfg.env,
+            "env_options": self.env_cfg.env_options(),
+            "learner_cfg": self.cfg.__dict__,
+        }
+        ckdir = self.run_dir / "checkpoints"
+        tmp = ckdir / "latest.pt.tmp"
+        torch.save(state, tmp)
+        os.replace(tmp, ckdir / "latest.pt")
+        if numbered:
+            self._last_numbered = self.updates // self.cfg.checkpoint_every
+            torch.save(state, ckdir / f"env_steps_{self.status.env_steps:09d}.pt")
+        return ckdir / "latest.pt"
+
+    def _load(self, path: Path) -> None:
+        if not path.exists():
+            raise FileNotFoundError(f"resume: no checkpoint at {path}")
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        self.agent.load_state_dict(state["agent"])
+        self.o_norm.load_state_dict(state["o_norm"])
+        self.g_norm.load_state_dict(state["g_norm"])
+        self.updates = int(state["updates"])
+        self.policy_version = int(state["policy_version"])
+        self.elapsed_offset = float(state.get("wall_time_s", 0.0))
+
+    def close(self) -> None:
+        self.evaluator.close()
+        self.metrics.close()
+        self.actors.close()
+        for e in (self._weights_pub, self._stats_pub, self._token):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def weights_from_checkpoint(path: str | Path) -> tuple[Weights, dict]:
+    """The actor and normaliser of a checkpoint as broadcast `Weights`, plus the checkpoint's metadata."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    lc = state["learner_cfg"]
+    spec = state["spec"]
+    from learner.networks import Actor
+
+    actor = Actor(spec["obs_dim"], spec["goal_dim"], spec["act_dim"], lc["hidden"], lc["layers"], spec["max_action"])
+    actor.load_state_dict(state["agent"]["actor"])
+    on, gn = Normalizer(spec["obs_dim"], lc["norm_eps"], lc["clip_range"]), Normalizer(spec["goal_dim"], lc["norm_eps"], lc["clip_range"])
+    on.load_state_dict(state["o_norm"])
+    gn.load_state_dict(state["g_norm"])
+    w = Weights(state["policy_version"], actor.numpy_layers(), on.mean, on.std, gn.mean, gn.std, spec["max_action"], lc["clip_obs"], lc["clip_range"])
+    return w, state

@@ -1,0 +1,88 @@
+"""metrics.csv (the run-directory contract) and TensorBoard events, written side by side."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+METRICS_COLUMNS = [
+    "wall_time_s",
+    "env_steps",
+    "episodes",
+    "updates",
+    "policy_version",
+    "eval_success",
+    "train_success",
+    "critic_loss",
+    "actor_loss",
+    "replay_size",
+    "env_steps_per_s",
+    "updates_per_s",
+    "actors_alive",
+    # extensions
+    "eval_return",
+    "eval_episodes",
+    "q_mean",
+    "replay_rejected",
+    "final",
+]
+
+# metrics.csv column -> namespaced TensorBoard tag
+TB_TAGS = {
+    "eval_success": "eval/success",
+    "eval_return": "eval/return",
+    "train_success": "charts/train_success",
+    "critic_loss": "losses/critic",
+    "actor_loss": "losses/actor",
+    "q_mean": "losses/q_mean",
+    "replay_size": "replay/size",
+    "replay_rejected": "replay/rejected",
+    "env_steps_per_s": "perf/env_steps_per_s",
+    "updates_per_s": "perf/updates_per_s",
+    "actors_alive": "actors/alive",
+    "policy_version": "charts/policy_version",
+    "updates": "charts/updates",
+}
+
+
+class MetricsWriter:
+    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
+        self.path = Path(run_dir) / "metrics.csv"
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._fh = open(self.path, "a", newline="")
+        self._csv = csv.DictWriter(self._fh, fieldnames=METRICS_COLUMNS, extrasaction="ignore")
+        if new:
+            self._csv.writeheader()
+            self._fh.flush()
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(log_dir=str(Path(run_dir) / "tb"))
+
+    def write(self, row: dict) -> None:
+        clean = {k: ("" if v is None or (isinstance(v, float) and math.isnan(v)) else v) for k, v in row.items()}
+        self._csv.writerow(clean)
+        self._fh.flush()
+        if self._tb is not None:
+            step = int(row.get("env_steps", 0))
+            for col, tag in TB_TAGS.items():
+                v = clean.get(col, "")
+                if v != "":
+                    self._tb.add_scalar(tag, float(v), step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    """Rows of a metrics.csv, numbers as floats, empty cells as None."""
+    out = []
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            out.append({k: (float(v) if v not in ("", None) else None) for k, v in row.items()})
+    return out

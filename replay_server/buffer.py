@@ -1,0 +1,79 @@
+"""Episode storage: a bounded ring of whole fixed-length episodes, with HER sampling.
+
+Known limits: episodes must all have the run's horizon T (Fetch and the robosuite wrappers guarantee it); capacity is
+rounded down to whole episodes; the oldest episodes are overwritten first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.envs import EnvSpec
+from replay_server.her import HerBatch, RewardFn, sample_her_batch
+
+
+class EpisodeBuffer:
+    """Not thread-safe: `replay_server.service.ReplayService` serialises access."""
+
+    def __init__(self, spec: EnvSpec, capacity_transitions: int) -> None:
+        self.spec = spec
+        self.horizon = spec.horizon
+        self.max_episodes = capacity_transitions // spec.horizon
+        if self.max_episodes < 1:
+            raise ValueError(f"capacity: {capacity_transitions} transitions hold no {spec.horizon}-step episode")
+        e, t = self.max_episodes, spec.horizon
+        self.obs = np.zeros((e, t + 1, spec.obs_dim), np.float32)
+        self.achieved_goal = np.zeros((e, t + 1, spec.goal_dim), np.float32)
+        self.desired_goal = np.zeros((e, t, spec.goal_dim), np.float32)
+        self.actions = np.zeros((e, t, spec.act_dim), np.float32)
+        self.n_episodes = 0  # stored now (<= max_episodes)
+        self._next = 0  # ring write position
+        self.episodes_inserted = 0
+
+    @property
+    def size(self) -> int:
+        """Stored transitions."""
+        return self.n_episodes * self.horizon
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.obs, self.achieved_goal, self.desired_goal, self.actions))
+
+    def check_shapes(self, obs: np.ndarray, ag: np.ndarray, g: np.ndarray, actions: np.ndarray) -> None:
+        """Raise ValueError unless the arrays are [n, T(+1), dim] episodes of this buffer's spec."""
+        n, t, s = actions.shape[0], self.horizon, self.spec
+        want = {
+            "obs": ((n, t + 1, s.obs_dim), obs.shape),
+            "achieved_goal": ((n, t + 1, s.goal_dim), ag.shape),
+            "desired_goal": ((n, t, s.goal_dim), g.shape),
+            "actions": ((n, t, s.act_dim), actions.shape),
+        }
+        for name, (expected, got) in want.items():
+            if tuple(got) != expected:
+                raise ValueError(f"{name}: shape {tuple(got)} where {expected} was expected")
+
+    def insert(self, obs: np.ndarray, ag: np.ndarray, g: np.ndarray, actions: np.ndarray) -> None:
+        """Insert n episodes (validated by `check_shapes` first)."""
+        self.check_shapes(obs, ag, g, actions)
+        n = actions.shape[0]
+        idx = (self._next + np.arange(n)) % self.max_episodes
+        self.obs[idx] = obs
+        self.achieved_goal[idx] = ag
+        self.desired_goal[idx] = g
+        self.actions[idx] = actions
+        self._next = int((self._next + n) % self.max_episodes)
+        self.n_episodes = min(self.max_episodes, self.n_episodes + n)
+        self.episodes_inserted += n
+
+    def sample(self, batch_size: int, replay_k: int, reward_fn: RewardFn, rng: np.random.Generator) -> HerBatch:
+        return sample_her_batch(
+            self.obs,
+            self.achieved_goal,
+            self.desired_goal,
+            self.actions,
+            self.n_episodes,
+            batch_size,
+            replay_k,
+            reward_fn,
+            rng,
+        )

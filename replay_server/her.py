@@ -1,0 +1,72 @@
+"""Hindsight Experience Replay, 'future' strategy, as a pure vectorised function.
+
+For a sampled transition at step t of an episode of length T, with probability future_p = 1 - 1 / (1 + replay_k) the
+desired goal is replaced by the achieved goal at a uniformly chosen step in (t, T] of the same episode, and the reward
+is recomputed with the environment's reward on (achieved_goal[t + 1], goal).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def future_p(replay_k: int) -> float:
+    """Share of relabelled goals for a given replay_k (k = 4 gives 0.8)."""
+    return 1.0 - 1.0 / (1.0 + replay_k)
+
+
+@dataclass
+class HerBatch:
+    obs: np.ndarray
+    goal: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    # Which rows were relabelled and with which step's achieved goal: kept for tests and diagnostics.
+    relabelled: np.ndarray
+    episode_idx: np.ndarray
+    t: np.ndarray
+    future_t: np.ndarray
+
+
+def sample_her_batch(
+    obs: np.ndarray,
+    achieved_goal: np.ndarray,
+    desired_goal: np.ndarray,
+    actions: np.ndarray,
+    n_episodes: int,
+    batch_size: int,
+    replay_k: int,
+    reward_fn: RewardFn,
+    rng: np.random.Generator,
+) -> HerBatch:
+    """Sample `batch_size` transitions uniformly from the first `n_episodes` episodes of the storage arrays
+    (obs [E, T+1, o], achieved_goal [E, T+1, g], desired_goal [E, T, g], actions [E, T, a]) with HER relabelling."""
+    if n_episodes < 1:
+        raise ValueError("n_episodes: nothing to sample from")
+    horizon = actions.shape[1]
+    ep = rng.integers(0, n_episodes, size=batch_size)
+    t = rng.integers(0, horizon, size=batch_size)
+    relabel = rng.random(batch_size) < future_p(replay_k)
+    # future_t uniform in {t+1, ..., T}: floor(u * (T - t)) is uniform in {0, ..., T - t - 1}.
+    future_t = t + 1 + (rng.random(batch_size) * (horizon - t)).astype(np.int64)
+    goal = desired_goal[ep, t].copy()
+    goal[relabel] = achieved_goal[ep[relabel], future_t[relabel]]
+    next_ag = achieved_goal[ep, t + 1]
+    rewards = reward_fn(next_ag, goal).astype(np.float32)
+    return HerBatch(
+        obs=obs[ep, t],
+        goal=goal,
+        actions=actions[ep, t],
+        rewards=rewards,
+        next_obs=obs[ep, t + 1],
+        relabelled=relabel,
+        episode_idx=ep,
+        t=t,
+        future_t=np.where(relabel, future_t, -1),
+    )

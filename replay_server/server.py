@@ -1,0 +1,107 @@
+"""The replay server's Zenoh front end: episodes in (subscriber), batches out (queryable), flow and stats out.
+
+Call loop: actors put `Episodes` on `key_episodes`; the learner sends `BatchRequest` queries to `key_sample` and gets
+`Batches` replies (or a 'wait' error when the rate limiter holds sampling back); every `stats_every_s`, and at once
+whenever insert permission flips, the server puts its `Stats` (with `insert_allowed`) on `key_stats(run, 'replay')`.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import zenoh
+
+from common.messages import (
+    BatchRequest,
+    Control,
+    MessageError,
+    Stats,
+    key_alive,
+    key_control,
+    key_episodes,
+    key_sample,
+    key_stats,
+)
+from replay_server.service import ReplayService
+
+SAMPLE_WAIT_S = 0.5  # longest a query waits for the rate limiter before a 'wait' reply; learner get timeouts exceed it
+
+
+class ReplayServer:
+    def __init__(self, session: zenoh.Session, run_id: str, service: ReplayService, stats_every_s: float = 1.0) -> None:
+        self.session = session
+        self.run_id = run_id
+        self.service = service
+        self.stats_every_s = stats_every_s
+        self.stop_event = threading.Event()
+        self.bad_requests = 0
+        self._queries: queue.Queue = queue.Queue()
+        self._stats_pub = session.declare_publisher(key_stats(run_id, "replay"), congestion_control=zenoh.CongestionControl.BLOCK)
+        service._on_flow_change = lambda allowed: self.publish_stats()
+        self._sub = session.declare_subscriber(key_episodes(run_id), self._on_episodes)
+        self._queryable = session.declare_queryable(key_sample(run_id), self._queries.put)
+        self._control = session.declare_subscriber(key_control(run_id), self._on_control)
+        self._token = session.liveliness().declare_token(key_alive(run_id, "replay"))
+        self._worker = threading.Thread(target=self._serve_queries, name="replay-sample", daemon=True)
+        self._worker.start()
+
+    def _on_episodes(self, sample: zenoh.Sample) -> None:
+        self.service.insert_payload(sample.payload.to_bytes())
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            if Control.decode(sample.payload.to_bytes()).command == "stop":
+                self.stop_event.set()
+        except MessageError:
+            pass
+
+    def _serve_queries(self) -> None:
+        while not self.stop_event.is_set():
+            try:
+                query = self._queries.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self._answer(query)
+            finally:
+                query.drop()
+
+    def _answer(self, query: zenoh.Query) -> None:
+        try:
+            req = BatchRequest.decode(query.payload.to_bytes() if query.payload is not None else b"")
+        except MessageError as e:
+            self.bad_requests += 1
+            query.reply_err(f"bad request: {e}")
+            return
+        batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S)
+        if batches is None:
+            query.reply_err("wait")
+        else:
+            query.reply(query.key_expr, batches.encode())
+
+    def publish_stats(self) -> None:
+        values = self.service.stats_values()
+        values["bad_requests"] = self.bad_requests
+        self._stats_pub.put(Stats("replay", "0", values).encode())
+
+    def run(self, external_stop: threading.Event | None = None) -> None:
+        """Publish stats until stopped (by a Control 'stop', `external_stop`, or `close`)."""
+        next_stats = 0.0
+        while not self.stop_event.is_set() and not (external_stop is not None and external_stop.is_set()):
+            now = time.monotonic()
+            if now >= next_stats:
+                self.publish_stats()
+                next_stats = now + self.stats_every_s
+            self.stop_event.wait(0.1)
+
+    def close(self) -> None:
+        self.stop_event.set()
+        self.service.close()
+        self._worker.join(timeout=2.0)
+        for entity in (self._sub, self._queryable, self._control, self._token, self._stats_pub):
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - already gone when the session closed first
+                pass

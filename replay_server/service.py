@@ -1,0 +1,155 @@
+"""The replay service: buffer + HER + rate limiter behind a thread-safe, transport-free interface.
+
+The same object serves an in-process learner (`coop train --two-process`, tests) and the Zenoh front end
+(`replay_server.server.ReplayServer`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from common.config import ReplayConfig
+from common.envs import EnvSpec
+from common.messages import Batches, Episodes, MessageError, ReplayStatus
+from replay_server.buffer import EpisodeBuffer
+from replay_server.her import RewardFn
+from replay_server.rate_limiter import RateLimiter
+
+
+class ReplayService:
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: ReplayConfig,
+        reward_fn: RewardFn,
+        seed: int = 0,
+        on_flow_change: Callable[[bool], None] | None = None,
+    ) -> None:
+        self.spec = spec
+        self.cfg = cfg
+        self.reward_fn = reward_fn
+        self.buffer = EpisodeBuffer(spec, cfg.capacity)
+        self.limiter = RateLimiter(cfg.min_size_to_sample, cfg.samples_per_insert, cfg.samples_per_insert_tolerance)
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._closed = False
+        self.inserted = 0  # transitions
+        self.samples = 0  # sampled transitions
+        self.rejected = 0
+        self.last_reject_reason = ""
+        self._success = deque(maxlen=100)
+        self._returns = deque(maxlen=100)
+        self._on_flow_change = on_flow_change
+        self._flow_state = True
+        self.started = time.monotonic()
+
+    # ------------------------------------------------------------------ inserting
+    def insert(self, eps: Episodes) -> None:
+        """Insert validated episodes; raises ValueError (nothing stored) if they do not fit this buffer."""
+        with self._cond:
+            self.buffer.check_shapes(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
+            self.buffer.insert(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
+            self.inserted += eps.n * self.buffer.horizon
+            self._success.extend(float(s) for s in eps.success)
+            self._returns.extend(float(r) for r in eps.ep_return)
+            self._cond.notify_all()
+            flow = self._flow_changed_locked()
+        self._emit_flow(flow)
+
+    def insert_payload(self, payload: bytes) -> bool:
+        """Decode and insert one wire message. A bad message is rejected, counted and leaves the buffer untouched."""
+        try:
+            eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
+            self.insert(eps)
+            return True
+        except (MessageError, ValueError) as e:
+            with self._lock:
+                self.rejected += 1
+                self.last_reject_reason = str(e)
+            return False
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, batch_size: int, n_batches: int = 1, timeout: float = 1.0) -> Batches | None:
+        """Up to `timeout` seconds for the rate limiter to allow `n_batches` x `batch_size` samples; None if not."""
+        n = batch_size * n_batches
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not self._closed and not self.limiter.can_sample(self.inserted, self.samples, n):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            if self._closed:
+                return None
+            parts = [self.buffer.sample(batch_size, self.cfg.replay_k, self.reward_fn, self._rng) for _ in range(n_batches)]
+            self.samples += n
+            status = self._status_locked()
+            flow = self._flow_changed_locked()
+        self._emit_flow(flow)
+        return Batches(
+            obs=np.stack([p.obs for p in parts]),
+            goal=np.stack([p.goal for p in parts]),
+            actions=np.stack([p.actions for p in parts]),
+            rewards=np.stack([p.rewards for p in parts]),
+            next_obs=np.stack([p.next_obs for p in parts]),
+            status=status,
+        )
+
+    # ------------------------------------------------------------------ status
+    def insert_allowed(self) -> bool:
+        with self._lock:
+            return self._insert_allowed_locked()
+
+    def _insert_allowed_locked(self) -> bool:
+        return self.limiter.can_insert(self.inserted, self.samples, self.buffer.horizon)
+
+    def _flow_changed_locked(self) -> bool | None:
+        now = self._insert_allowed_locked()
+        if now != self._flow_state:
+            self._flow_state = now
+            return now
+        return None
+
+    def _emit_flow(self, flow: bool | None) -> None:
+        if flow is not None and self._on_flow_change is not None:
+            self._on_flow_change(flow)
+
+    def status(self) -> ReplayStatus:
+        with self._lock:
+            return self._status_locked()
+
+    def _status_locked(self) -> ReplayStatus:
+        return ReplayStatus(
+            env_steps=self.inserted,
+            episodes=self.buffer.episodes_inserted,
+            size=self.buffer.size,
+            samples=self.samples,
+            train_success=float(np.mean(self._success)) if self._success else float("nan"),
+            rejected=self.rejected,
+            insert_allowed=self._insert_allowed_locked(),
+        )
+
+    def stats_values(self) -> dict:
+        """Everything `coop status` shows about the replay server."""
+        s = self.status()
+        elapsed = max(1e-9, time.monotonic() - self.started)
+        return {
+            **s.to_dict(),
+            "bytes": self.buffer.nbytes,
+            "capacity": self.buffer.max_episodes * self.buffer.horizon,
+            "insert_rate": self.inserted / elapsed,
+            "sample_rate": self.samples / elapsed,
+            "last_reject_reason": self.last_reject_reason,
+            "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
+        }
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
