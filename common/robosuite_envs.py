@@ -31,31 +31,40 @@ from gymnasium.envs.registration import EnvSpec as GymEnvSpec
 
 TASKS = ("Lift", "TwoArmLift")
 CONTROLLERS = ("osc_position", "osc_pose")
-DEFAULT_HORIZON = {"Lift": 50, "TwoArmLift": 100}
+ACTION_FRAMES = ("world", "base")
+DEFAULT_HORIZON = {"Lift": 100, "TwoArmLift": 100}
 DEFAULT_ROBOTS = {"Lift": ["Panda"], "TwoArmLift": ["Panda", "Panda"]}
 DISTANCE_THRESHOLD = 0.05
 LIFT_GOAL_XY_RANGE = 0.15
 LIFT_GOAL_Z_MAX = 0.20
 LIFT_GOAL_AIR_PROB = 0.5
 TWOARM_LIFT_HEIGHT = (0.15, 0.25)
+TWOARM_POT_YAW_RANGE = np.pi / 6
+TWOARM_WRIST_OFFSET = np.pi / 2
 RENDER_DEFAULTS = {"render_camera": "frontview", "render_width": 256, "render_height": 256}
 
 
 @dataclass(frozen=True)
-class GoalConfig:
-    """Goal sampling and success parameters (keyword options of `make_robosuite_env`)."""
+class TaskConfig:
+    """Goal sampling, success and initial-state parameters (keyword options of `make_robosuite_env`)."""
 
     distance_threshold: float = DISTANCE_THRESHOLD
     goal_xy_range: float = LIFT_GOAL_XY_RANGE  # Lift: half-width of the x, y target square around the table centre
     goal_z_max: float = LIFT_GOAL_Z_MAX  # Lift: highest in-air target above the cube's resting height
     goal_air_prob: float = LIFT_GOAL_AIR_PROB  # Lift: probability that the target is in the air
     lift_height: tuple[float, float] = TWOARM_LIFT_HEIGHT  # TwoArmLift: range of the handles' target rise
+    # TwoArmLift: the pot's yaw is drawn from pi +- pot_yaw_range (robosuite: pi/3), and each arm's last joint starts
+    # wrist_offset rad further (robosuite: 0) so the default fingers close across the handle bars: with the
+    # position-only controller the gripper cannot turn, and robosuite's own start only grasps near the range's ends.
+    pot_yaw_range: float = TWOARM_POT_YAW_RANGE
+    wrist_offset: float = TWOARM_WRIST_OFFSET
 
 
-def controller_configs(controller: str, robots: list[str]) -> list[dict]:
+def controller_configs(controller: str, robots: list[str], action_frame: str = "world") -> list[dict]:
     """robosuite 1.5 composite (BASIC) controller configs, one per robot: the robot's default composite config with
     every arm driven by the `controller` part controller (OSC_POSITION: 3-D delta position, OSC_POSE: 6-D delta pose)
-    plus a 1-D GRIP gripper."""
+    plus a 1-D GRIP gripper. `action_frame`: "world" (deltas in world axes, like Fetch; default here) or "base"
+    (each robot's base frame, robosuite's default)."""
     from robosuite.controllers import load_part_controller_config
     from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
     from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
@@ -63,7 +72,10 @@ def controller_configs(controller: str, robots: list[str]) -> list[dict]:
     name = controller.lower()
     if name not in CONTROLLERS:
         raise ValueError(f"controller: unknown {controller!r} (known: {', '.join(CONTROLLERS)})")
+    if action_frame not in ACTION_FRAMES:
+        raise ValueError(f"action_frame: unknown {action_frame!r} (known: {', '.join(ACTION_FRAMES)})")
     part = load_part_controller_config(default_controller=name.upper())
+    part["input_ref_frame"] = action_frame
     configs = []
     for robot in robots:
         if robot not in REGISTERED_ROBOTS:
@@ -73,19 +85,31 @@ def controller_configs(controller: str, robots: list[str]) -> list[dict]:
 
 
 def _goal_site_class(base: type, n_sites: int) -> type:
-    """A subclass of a robosuite task whose model has `n_sites` visual-only goal markers (no physics effect)."""
-    from robosuite.utils.mjcf_utils import new_site
+    """A subclass of a robosuite task whose model has `n_sites` visual-only goal markers (mocap bodies holding one
+    sphere site each: no geoms, no joints, so no effect on the physics)."""
+    from robosuite.utils.mjcf_utils import new_body, new_site
 
     def _load_model(self) -> None:
         base._load_model(self)
         for i in range(n_sites):
-            site = new_site(name=f"coop_goal{i}", rgba=(0.1, 0.9, 0.1, 0.5), size=(0.02,), type="sphere")
-            self.model.worldbody.append(site)
+            body = new_body(name=f"coop_goal{i}", mocap="true")
+            body.append(new_site(name=f"coop_goal{i}_site", rgba=(0.1, 0.9, 0.1, 0.5), size=(0.02,), type="sphere"))
+            self.model.worldbody.append(body)
 
     return type(f"CoopGoal{base.__name__}", (base,), {"_load_model": _load_model})
 
 
 _TASK_CLASSES: dict[str, type] = {}
+
+
+def _adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
+    """Apply `TaskConfig.pot_yaw_range` and `wrist_offset` (takes effect from the next reset)."""
+    rs_env.placement_initializer.rotation = (np.pi - config.pot_yaw_range, np.pi + config.pot_yaw_range)
+    for robot in rs_env.robots:
+        qpos = np.array(robot.init_qpos, dtype=np.float64)
+        ends = [len(qpos) - 1] if len(robot.arms) == 1 else [robot._joint_split_idx - 1, len(qpos) - 1]
+        qpos[ends] += config.wrist_offset
+        robot.init_qpos = qpos
 
 
 def _task_class(task: str) -> type:
@@ -115,7 +139,7 @@ class RobosuiteGoalEnv(gym.Env):
         *,
         horizon: int,
         held_arms: tuple[int, ...] = (),
-        goal: GoalConfig | None = None,
+        config: TaskConfig | None = None,
         render_mode: str | None = None,
         render_camera: str = "frontview",
         render_width: int = 256,
@@ -127,8 +151,8 @@ class RobosuiteGoalEnv(gym.Env):
         self.task = task
         self.robosuite_env = rs_env
         self.horizon = int(horizon)
-        self.goal_config = goal or GoalConfig()
-        self.distance_threshold = float(self.goal_config.distance_threshold)
+        self.config = config or TaskConfig()
+        self.distance_threshold = float(self.config.distance_threshold)
         self.render_mode = render_mode
         self._render_args = (render_camera, int(render_width), int(render_height))
         self.metadata = {**self.metadata, "render_fps": int(rs_env.control_freq)}
@@ -210,7 +234,6 @@ class RobosuiteGoalEnv(gym.Env):
                     "site": int(robot.eef_site_id[arm]),
                 }
             )
-        self._goal_site_ids = []
         if self.task == "Lift":
             self._body_id = int(env.cube_body_id)
             self._point_sites: list[int] = []
@@ -220,7 +243,8 @@ class RobosuiteGoalEnv(gym.Env):
             self._point_sites = [int(env.handle0_site_id), int(env.handle1_site_id)]
             self._goal_dim = 6
         n_goal_sites = self._goal_dim // 3
-        self._goal_site_ids = [int(env.sim.model.site_name2id(f"coop_goal{i}")) for i in range(n_goal_sites)]
+        bodies = [env.sim.model.body_name2id(f"coop_goal{i}") for i in range(n_goal_sites)]
+        self._goal_mocap_ids = [int(self._m.body_mocapid[b]) for b in bodies]
         self._vel = np.zeros(6)
 
     def _build_layout(self) -> list[tuple[str, slice]]:
@@ -299,7 +323,7 @@ class RobosuiteGoalEnv(gym.Env):
         }
 
     def _sample_goal(self, achieved: np.ndarray) -> np.ndarray:
-        rng, cfg, env = self.np_random, self.goal_config, self.robosuite_env
+        rng, cfg, env = self.np_random, self.config, self.robosuite_env
         if self.task == "TwoArmLift":
             rise = rng.uniform(*cfg.lift_height)
             return (achieved.astype(np.float64) + np.tile([0.0, 0.0, rise], 2)).astype(np.float32)
@@ -332,8 +356,8 @@ class RobosuiteGoalEnv(gym.Env):
         self._t = 0
         self._needs_reset = False
         self._goal = self._sample_goal(self._achieved_goal())
-        for i, site in enumerate(self._goal_site_ids):
-            self._m.site_pos[site] = self._goal[3 * i : 3 * i + 3]
+        for i, mocap in enumerate(self._goal_mocap_ids):
+            self._d.mocap_pos[mocap] = self._goal[3 * i : 3 * i + 3]
         env.sim.forward()
         obs = self._get_obs()
         return obs, self._info(obs)
@@ -386,7 +410,7 @@ def make_robosuite_env(
     `horizon`: episode length in steps (default 50 for Lift, 100 for TwoArmLift, at `control_freq` 20 Hz: 2.5 s and
     5 s). `held_arms`: arm indices whose action slice is forced to zero (the arm holds still; single-arm mode).
     `render_mode="rgb_array"`: `render()` returns an HxWx3 uint8 frame (keywords render_camera, render_width,
-    render_height). Goal keywords: those of `GoalConfig`. Any other keyword goes to `robosuite.make`.
+    render_height). Goal keywords: those of `TaskConfig`. Any other keyword goes to `robosuite.make`.
     """
     if task not in TASKS:
         raise ValueError(f"robosuite: unknown task {task!r} (known: {', '.join(TASKS)})")
@@ -396,12 +420,13 @@ def make_robosuite_env(
     horizon = int(horizon) if horizon else DEFAULT_HORIZON[task]
     if horizon <= 0:
         raise ValueError(f"horizon: must be positive, got {horizon}")
-    goal_keys = set(GoalConfig.__dataclass_fields__)
-    goal = GoalConfig(**{k: extra.pop(k) for k in list(extra) if k in goal_keys})
+    config_keys = set(TaskConfig.__dataclass_fields__)
+    config = TaskConfig(**{k: extra.pop(k) for k in list(extra) if k in config_keys})
     render = {k: extra.pop(k, v) for k, v in RENDER_DEFAULTS.items()}
+    action_frame = extra.pop("action_frame", "world")
     kwargs: dict[str, Any] = dict(
         robots=robots,
-        controller_configs=controller_configs(controller, robots),
+        controller_configs=controller_configs(controller, robots, action_frame),
         control_freq=control_freq,
         horizon=horizon,
         ignore_done=True,
@@ -415,8 +440,10 @@ def make_robosuite_env(
     )
     kwargs.update(extra)
     rs_env = _task_class(task)(**kwargs)
+    if task == "TwoArmLift":
+        _adjust_two_arm_start(rs_env, config)
     env = RobosuiteGoalEnv(
-        task, rs_env, horizon=horizon, held_arms=tuple(held_arms), goal=goal, render_mode=render_mode, seed=seed,
+        task, rs_env, horizon=horizon, held_arms=tuple(held_arms), config=config, render_mode=render_mode, seed=seed,
         **render,
     )
     env.spec = GymEnvSpec(

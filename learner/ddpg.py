@@ -60,8 +60,9 @@ class DDPG:
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        # fused Adam: one kernel per step instead of a Python loop over parameters (about 10% of an update on CPU).
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
         self.clip_return = 1.0 / (1.0 - cfg.gamma)
 
     def update(
@@ -77,10 +78,13 @@ class DDPG:
         self.critic_opt.step()
 
         pi = self.actor(obs_goal)
+        # The actor's gradient flows through the critic's input only: skip the critic's weight gradients.
+        self.critic.requires_grad_(False)
         la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action)
         self.actor_opt.zero_grad(set_to_none=True)
         la.backward()
         self.actor_opt.step()
+        self.critic.requires_grad_(True)
         return UpdateResult(float(lc.detach()), float(la.detach()), float(q.detach().mean()))
 
     def update_targets(self) -> None:

@@ -216,8 +216,9 @@ class Learner:
         dev = self.device
         og = torch.from_numpy(self._inputs(batch["obs"], batch["goal"])).to(dev)
         nog = torch.from_numpy(self._inputs(batch["next_obs"], batch["goal"])).to(dev)
-        act = torch.from_numpy(np.ascontiguousarray(batch["actions"])).to(dev)
-        rew = torch.from_numpy(np.ascontiguousarray(batch["rewards"])).to(dev)
+        # Batches decoded from the wire are read-only views on the payload: copy the two small arrays torch keeps.
+        act = torch.from_numpy(np.array(batch["actions"], np.float32)).to(dev)
+        rew = torch.from_numpy(np.array(batch["rewards"], np.float32)).to(dev)
         r = self.agent.update(og, act, rew, nog)
         self._losses.append((r.critic_loss, r.actor_loss, r.q_mean))
         self.updates += 1

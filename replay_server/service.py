@@ -80,7 +80,7 @@ class ReplayService:
         n = batch_size * n_batches
         deadline = time.monotonic() + timeout
         with self._cond:
-            while not self._closed and not self.limiter.can_sample(self.inserted, self.samples, n):
+            while not self._closed and not self.limiter.can_sample(self.inserted, self.samples):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
@@ -107,7 +107,7 @@ class ReplayService:
             return self._insert_allowed_locked()
 
     def _insert_allowed_locked(self) -> bool:
-        return self.limiter.can_insert(self.inserted, self.samples, self.buffer.horizon)
+        return self.limiter.can_insert(self.inserted, self.samples)
 
     def _flow_changed_locked(self) -> bool | None:
         now = self._insert_allowed_locked()

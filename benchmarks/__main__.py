@@ -1,0 +1,94 @@
+"""`python -m benchmarks --list` and `python -m benchmarks NAME [--quick]`.
+
+The last line a run prints is one JSON object: ``{"bench", "value", "baseline", "ratio", "unit", ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+from typing import Any
+
+from benchmarks import discover, is_benchmark
+
+
+def _clean(v: Any) -> Any:
+    """JSON has no NaN / inf: they become null. numpy scalars become Python numbers."""
+    if hasattr(v, "item") and callable(v.item) and not isinstance(v, (list, dict, str)):
+        try:
+            v = v.item()
+        except (TypeError, ValueError):
+            pass
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    return v
+
+
+def result_record(name: str, result: dict) -> dict:
+    """The contract's record: bench first, then value, baseline, ratio (value / baseline unless given) and unit."""
+    if not isinstance(result, dict) or "value" not in result or "baseline" not in result or "unit" not in result:
+        raise ValueError(f"{name}: run() must return a dict with value, baseline and unit, got {result!r}")
+    value, baseline = result["value"], result["baseline"]
+    ratio = result.get("ratio")
+    if ratio is None:
+        try:
+            ratio = float(value) / float(baseline)
+        except (TypeError, ValueError, ZeroDivisionError):
+            ratio = None
+    extra = {k: v for k, v in result.items() if k not in ("bench", "value", "baseline", "ratio", "unit")}
+    return _clean({"bench": name, "value": value, "baseline": baseline, "ratio": ratio, "unit": result["unit"], **extra})
+
+
+def _find(name: str):
+    if not name.startswith("_"):
+        try:
+            module = importlib.import_module(f"benchmarks.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"benchmarks.{name}":
+                raise
+        else:
+            if is_benchmark(module):
+                return module
+    found, _ = discover()
+    for b in found:
+        if b.name == name:
+            return b.module
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description="Run one coop-rl benchmark.")
+    parser.add_argument("name", nargs="?", help="Benchmark to run (see --list).")
+    parser.add_argument("--list", action="store_true", help="List the benchmarks and exit.")
+    parser.add_argument("--quick", action="store_true", help="A shorter run (under a minute for most benchmarks).")
+    args = parser.parse_args(argv)
+    if args.list:
+        found, errors = discover()
+        width = max((len(b.name) for b in found), default=0)
+        for b in found:
+            print(f"{b.name:<{width}}  {b.description}")
+        for mod, err in errors.items():
+            print(f"(benchmarks.{mod} did not import: {err})", file=sys.stderr)
+        return 0
+    if not args.name:
+        parser.error("name a benchmark, or --list")
+    module = _find(args.name)
+    if module is None:
+        parser.error(f"no benchmark named {args.name!r} (see --list)")
+    result = module.run(quick=args.quick)
+    record = result_record(module.NAME, result)
+    sys.stderr.flush()
+    sys.stdout.flush()
+    print(json.dumps(record, allow_nan=False), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""The live progress view of `coop train`, fed by the learner's output lines.
+
+The learner prints one line per metrics row::
+
+    [learner] total_env_steps=20000 wall_time_s=30.2 env_steps=5800 updates=1998 ... eval_success=0.35 ... final=0
+
+The launcher reads the learner's stdout and stderr through pipes (`follow`), copies every line into the learner's
+log file, and hands it to a view:
+
+- `PlainProgress` (stdout not a terminal: CI, tests, pipes, `| tee`): every line passes through unchanged, stdout
+  lines to stdout and stderr lines to stderr, so the `[learner] key=value` lines stay line-based and parseable.
+- `RichProgress` (a terminal): one live bar with env steps done of the budget, env steps/s, updates/s, the latest
+  evaluation's success rate and an ETA; evaluation results and any other output are printed above it.
+
+`COOP_PROGRESS=plain|rich` overrides the choice.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from typing import IO, Any, Protocol
+
+PREFIX = "[learner] "
+
+
+def parse_value(text: str) -> int | float | str | None:
+    """'' -> None, '12' -> 12, '0.35' -> 0.35, anything else stays a string."""
+    if text == "":
+        return None
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_progress_line(line: str) -> dict[str, Any] | None:
+    """The key=value fields of a learner line (`[learner] k=v k=v ...`), or None for any other line."""
+    line = line.strip()
+    if not line.startswith(PREFIX):
+        return None
+    fields: dict[str, Any] = {}
+    for token in line[len(PREFIX) :].split():
+        key, eq, value = token.partition("=")
+        if not eq or not key:
+            return None
+        fields[key] = parse_value(value)
+    return fields or None
+
+
+def is_progress(fields: dict[str, Any] | None) -> bool:
+    """A metrics-row line (as opposed to e.g. the learner's start-up line, which is key=value too)."""
+    return bool(fields) and "env_steps" in fields and "total_env_steps" in fields
+
+
+class ProgressView(Protocol):
+    def feed(self, line: str, stream: str = "out") -> None:
+        """One line (without its newline) from the learner's 'out' or 'err' stream."""
+
+    def close(self) -> None: ...
+
+
+class PlainProgress:
+    """Lines pass through unchanged: for pipes, files and CI logs."""
+
+    def __init__(self, out: IO[str] | None = None, err: IO[str] | None = None) -> None:
+        self._out, self._err = out, err
+        self._lock = threading.Lock()
+
+    def feed(self, line: str, stream: str = "out") -> None:
+        target = (self._err or sys.stderr) if stream == "err" else (self._out or sys.stdout)
+        with self._lock:
+            try:
+                target.write(line + "\n")
+                target.flush()
+            except (BrokenPipeError, ValueError):
+                pass  # our own output went away; keep draining the child so it never blocks
+
+    def close(self) -> None:
+        pass
+
+
+def _fmt_duration(seconds: float | None) -> str:
+    if seconds is None or seconds != seconds or seconds < 0 or seconds == float("inf"):
+        return "-:--:--"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _fmt_rate(v: Any) -> str:
+    return "-" if not isinstance(v, (int, float)) else f"{v:,.0f}" if v >= 100 else f"{v:.1f}"
+
+
+class ProgressState:
+    """What the bar shows, folded from successive progress lines (pure: no terminal involved)."""
+
+    def __init__(self) -> None:
+        self.total: int | None = None
+        self.env_steps = 0
+        self.env_steps_per_s: float | None = None
+        self.updates_per_s: float | None = None
+        self.eval_success: float | None = None
+        self.eval_at: int | None = None
+        self.actors_alive: int | None = None
+        self._first: tuple[float, int] | None = None  # (wall_time_s, env_steps) of the first row
+        self._last_wall: float | None = None
+
+    def update(self, f: dict[str, Any]) -> None:
+        self.total = int(f["total_env_steps"]) if isinstance(f.get("total_env_steps"), (int, float)) else self.total
+        steps = f.get("env_steps")
+        if isinstance(steps, (int, float)):
+            self.env_steps = int(steps)
+        wall = f.get("wall_time_s")
+        if isinstance(wall, (int, float)):
+            self._last_wall = float(wall)
+            if self._first is None:
+                self._first = (float(wall), self.env_steps)
+        for key in ("env_steps_per_s", "updates_per_s", "actors_alive"):
+            if isinstance(f.get(key), (int, float)):
+                setattr(self, key, f[key])
+        if isinstance(f.get("eval_success"), (int, float)):
+            self.eval_success, self.eval_at = float(f["eval_success"]), self.env_steps
+
+    def mean_rate(self) -> float | None:
+        """Env steps/s since the first row: steadier than one row's rate, for the ETA."""
+        if self._first is None or self._last_wall is None or self._last_wall <= self._first[0]:
+            return self.env_steps_per_s or None
+        rate = (self.env_steps - self._first[1]) / (self._last_wall - self._first[0])
+        return rate if rate > 0 else (self.env_steps_per_s or None)
+
+    def eta_s(self) -> float | None:
+        rate = self.mean_rate()
+        if self.total is None or not rate:
+            return None
+        return max(0, self.total - self.env_steps) / rate
+
+
+class RichProgress:
+    """A live bar on a terminal; evaluation results and other lines are printed above it."""
+
+    def __init__(self, console=None) -> None:
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = console or Console()
+        self.state = ProgressState()
+        self._lock = threading.Lock()
+        self._progress = Progress(
+            TextColumn("[bold]train"),
+            BarColumn(),
+            TextColumn("{task.fields[steps]}"),
+            TextColumn("{task.fields[rates]}"),
+            TextColumn("eval {task.fields[eval]}"),
+            TextColumn("elapsed"),
+            TimeElapsedColumn(),
+            TextColumn("ETA {task.fields[eta]}"),
+            console=self.console,
+            transient=False,
+        )
+        self._task = self._progress.add_task("train", total=None, steps="waiting for the learner", rates="",
+                                             eval="-", eta="-:--:--")
+        self._progress.start()
+        self._closed = False
+
+    def feed(self, line: str, stream: str = "out") -> None:
+        fields = parse_progress_line(line) if stream == "out" else None
+        with self._lock:
+            if self._closed:
+                return
+            if not is_progress(fields):
+                self._progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
+                return
+            st = self.state
+            st.update(fields)
+            if fields.get("eval_success") is not None:
+                what = "final evaluation" if fields.get("final") else "eval"
+                self._progress.console.print(
+                    f"[learner] {what} @ {st.env_steps:,} env steps: success {st.eval_success:.2f} "
+                    f"(policy v{fields.get('policy_version', '?')}, {_fmt_duration(fields.get('wall_time_s'))})",
+                    markup=False,
+                    highlight=False,
+                )
+            total = st.total or None
+            self._progress.update(
+                self._task,
+                total=total,
+                completed=min(st.env_steps, total) if total else st.env_steps,
+                steps=f"{st.env_steps:,}/{total:,} steps" if total else f"{st.env_steps:,} steps",
+                rates=f"{_fmt_rate(st.env_steps_per_s)} steps/s  {_fmt_rate(st.updates_per_s)} upd/s",
+                eval="-" if st.eval_success is None else f"{st.eval_success:.2f}",
+                eta=_fmt_duration(st.eta_s()),
+            )
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._progress.stop()
+
+
+def make_view(out: IO[str] | None = None, mode: str | None = None) -> ProgressView:
+    """Rich on a terminal, plain otherwise; `mode` (or $COOP_PROGRESS) 'rich' | 'plain' | 'auto' overrides."""
+    out = out or sys.stdout
+    mode = (mode or os.environ.get("COOP_PROGRESS") or "auto").lower()
+    if mode not in ("auto", "rich", "plain"):
+        raise ValueError(f"COOP_PROGRESS: must be auto, rich or plain, got {mode!r}")
+    tty = bool(getattr(out, "isatty", lambda: False)()) and os.environ.get("TERM") != "dumb"
+    if mode == "rich" or (mode == "auto" and tty):
+        from rich.console import Console
+
+        return RichProgress(Console(file=out, force_terminal=True if mode == "rich" else None))
+    return PlainProgress(out)
+
+
+class OutputFollower:
+    """Threads that read a child's stdout / stderr line by line into a view, copying every line to a log file.
+
+    Reading never stops before end of file, whatever the view does, so the child can never block on a full pipe.
+    """
+
+    def __init__(self, view: ProgressView, log: IO[bytes] | None = None) -> None:
+        self.view = view
+        self._log = log
+        self._log_lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
+
+    def follow(self, stream: IO[bytes], name: str) -> None:
+        t = threading.Thread(target=self._pump, args=(stream, name), name=f"follow-{name}", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _pump(self, stream: IO[bytes], name: str) -> None:
+        try:
+            for raw in iter(stream.readline, b""):
+                if self._log is not None:
+                    with self._log_lock:
+                        try:
+                            self._log.write(raw)
+                            self._log.flush()
+                        except (OSError, ValueError):
+                            pass
+                try:
+                    self.view.feed(raw.decode("utf-8", errors="replace").rstrip("\r\n"), name)
+                except Exception:  # noqa: BLE001  a display problem must not stop the draining
+                    pass
+        finally:
+            stream.close()
+
+    def join(self, timeout: float) -> bool:
+        """Wait (bounded) until every stream reached end of file; True when all did."""
+        deadline = time.monotonic() + timeout
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        return not any(t.is_alive() for t in self._threads)

@@ -1,0 +1,53 @@
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+import pytest
+
+
+def wait_until(cond: Callable[[], bool], timeout: float = 10.0, interval: float = 0.02, what: str = "condition") -> None:
+    """Poll `cond` until true or fail after `timeout` seconds (never a bare sleep)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
+def sparse_reward(threshold: float = 0.05):
+    """Fetch's reward: -1 unless the goals are within `threshold` (vectorised)."""
+
+    def fn(ag: np.ndarray, g: np.ndarray) -> np.ndarray:
+        return -(np.linalg.norm(ag - g, axis=-1) > threshold).astype(np.float32)
+
+    return fn
+
+
+def make_episodes(n: int, horizon: int, obs_dim: int = 4, goal_dim: int = 3, act_dim: int = 2, seed: int = 0, actor_id: int = 0):
+    """Synthetic episodes whose achieved goal at step t encodes (episode id, t) so relabelling can be traced."""
+    from common.messages import Episodes
+
+    rng = np.random.default_rng(seed)
+    ag = np.zeros((n, horizon + 1, goal_dim), np.float32)
+    ag[:, :, 0] = (seed * 1000 + np.arange(n))[:, None]
+    ag[:, :, 1] = np.arange(horizon + 1)[None, :]
+    return Episodes(
+        actor_id=actor_id,
+        policy_version=1,
+        obs=rng.standard_normal((n, horizon + 1, obs_dim)).astype(np.float32),
+        achieved_goal=ag,
+        desired_goal=np.full((n, horizon, goal_dim), -7.0, np.float32),
+        actions=rng.uniform(-1, 1, (n, horizon, act_dim)).astype(np.float32),
+        success=np.zeros(n, np.float32),
+        ep_return=np.full(n, -float(horizon), np.float32),
+    )
+
+
+@pytest.fixture
+def tiny_spec():
+    from common.envs import EnvSpec
+
+    return EnvSpec(obs_dim=4, goal_dim=3, act_dim=2, horizon=10, max_action=1.0)

@@ -1,0 +1,107 @@
+"""Replay server and actor-like publishers over real Zenoh on loopback: exact counts in and out."""
+
+from __future__ import annotations
+
+import zenoh
+
+from common.config import ReplayConfig, ZenohConfig
+from common.messages import Stats, key_episodes, key_stats
+from common.transport import open_session
+from learner.batch_source import ZenohBatchSource
+from replay_server.server import ReplayServer
+from replay_server.service import ReplayService
+from tests.conftest import make_episodes, sparse_reward, wait_until
+
+RUN = "itest"
+
+
+def _server(session, spec, **cfg):
+    svc = ReplayService(spec, ReplayConfig(**{"min_size_to_sample": 1, "samples_per_insert": 0.0, **cfg}), sparse_reward())
+    return ReplayServer(session, RUN, svc, stats_every_s=0.2), svc
+
+
+def _wait_matched(pub, timeout=10.0):
+    wait_until(lambda: pub.matching_status.matching, timeout, what="a subscriber matching the publisher")
+
+
+def test_exact_counts_in_and_bad_messages_rejected(zenoh_pair, tiny_spec):
+    hub, other, _ = zenoh_pair
+    server, svc = _server(hub, tiny_spec)
+    try:
+        pub = other.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        _wait_matched(pub)
+        n_msgs, per_msg = 40, 3
+        for i in range(n_msgs):
+            pub.put(make_episodes(per_msg, tiny_spec.horizon, seed=i).encode())
+            if i % 10 == 0:
+                pub.put(b"\x00not-a-message")
+                pub.put(make_episodes(1, tiny_spec.horizon + 2).encode())  # wrong horizon
+        expected = n_msgs * per_msg * tiny_spec.horizon
+        wait_until(lambda: svc.inserted >= expected and svc.rejected >= 8, what="all episodes inserted")
+        assert svc.inserted == expected
+        assert svc.buffer.episodes_inserted == n_msgs * per_msg
+        assert svc.rejected == 8
+    finally:
+        server.close()
+
+
+def test_several_publisher_sessions(zenoh_pair, tiny_spec):
+    hub, _, ep = zenoh_pair
+    server, svc = _server(hub, tiny_spec)
+    try:
+        with open_session(ZenohConfig(connect=[ep])) as a, open_session(ZenohConfig(connect=[ep])) as b:
+            pubs = [s.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK) for s in (a, b)]
+            for p in pubs:
+                _wait_matched(p)
+            for i in range(25):
+                for j, p in enumerate(pubs):
+                    p.put(make_episodes(2, tiny_spec.horizon, seed=100 * j + i, actor_id=j).encode())
+            expected = 25 * 2 * 2 * tiny_spec.horizon
+            wait_until(lambda: svc.inserted >= expected, what="episodes from both publishers")
+            assert svc.inserted == expected and svc.rejected == 0
+    finally:
+        server.close()
+
+
+def test_batches_served_over_zenoh_with_status(zenoh_pair, tiny_spec):
+    hub, other, _ = zenoh_pair
+    server, svc = _server(hub, tiny_spec)
+    svc.insert(make_episodes(5, tiny_spec.horizon))
+    source = ZenohBatchSource(other, RUN, batch_size=32, batches_per_reply=2, prefetch=2)
+    try:
+        got = [source.next_batch(timeout=10.0) for _ in range(10)]
+        assert all(g is not None for g in got)
+        batch, status = got[-1]
+        assert batch["obs"].shape == (32, tiny_spec.obs_dim) and batch["goal"].shape == (32, tiny_spec.goal_dim)
+        assert batch["rewards"].shape == (32,) and set(batch["rewards"].tolist()) <= {-1.0, 0.0}
+        assert status.env_steps == 5 * tiny_spec.horizon
+        assert svc.samples >= 10 * 32
+    finally:
+        source.close()
+        server.close()
+
+
+def test_rate_limiter_holds_learner_and_signals_actors(zenoh_pair, tiny_spec):
+    hub, other, _ = zenoh_pair
+    server, svc = _server(hub, tiny_spec, min_size_to_sample=10, samples_per_insert=2.0, samples_per_insert_tolerance=0.0)
+    flow = []
+    sub = other.declare_subscriber(key_stats(RUN, "replay"), lambda s: flow.append(Stats.decode(s.payload.to_bytes()).values["insert_allowed"]))
+    svc.insert(make_episodes(3, tiny_spec.horizon))  # 30 transitions, 20 beyond the minimum: 40 samples allowed
+    source = ZenohBatchSource(other, RUN, batch_size=8, batches_per_reply=1, prefetch=1)
+    try:
+        got = 0
+        while source.next_batch(timeout=2.0) is not None:  # drain: exactly 5 batches of 8 are allowed
+            got += 1
+        assert got == 5 and svc.samples == 40
+        # the learner is now held at the ratio: no more samples however long it asks
+        wait_until(lambda: source.waits >= 1, what="a 'wait' reply")
+        assert svc.samples == 40 and source.next_batch(timeout=0.5) is None
+        # more data releases it
+        svc.insert(make_episodes(1, tiny_spec.horizon, seed=1))
+        assert source.next_batch(timeout=5.0) is not None
+        wait_until(lambda: svc.samples >= 40 + 8, what="sampling to resume")
+        wait_until(lambda: len(flow) > 0, what="flow/stats messages")
+    finally:
+        sub.undeclare()
+        source.close()
+        server.close()

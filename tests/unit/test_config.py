@@ -1,0 +1,62 @@
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from common.cli import build_parser, main
+from common.config import ConfigError, add_config_args, resolve, to_toml
+
+
+def _parse(argv, sections=("run", "learner", "zenoh")):
+    p = argparse.ArgumentParser()
+    add_config_args(p, list(sections))
+    return p.parse_args(argv)
+
+
+def test_defaults_are_baselines():
+    c = resolve(["learner", "replay", "actor"])
+    lc = c["learner"]
+    assert (lc.hidden, lc.layers, lc.lr_actor, lc.batch_size, lc.gamma, lc.polyak, lc.action_l2) == (256, 3, 1e-3, 256, 0.98, 0.95, 1.0)
+    assert c["replay"].replay_k == 4 and (c["actor"].noise_eps, c["actor"].random_eps) == (0.2, 0.3)
+
+
+def test_flags_override_toml_override_defaults():
+    toml = {"learner": {"batch_size": 128, "gamma": 0.9}, "total_env_steps": 777}
+    c = resolve(["run", "learner"], _parse(["--batch-size", "64"]), toml)
+    assert c["learner"].batch_size == 64 and c["learner"].gamma == 0.9 and c["run"].total_env_steps == 777
+
+
+def test_errors_name_the_field():
+    with pytest.raises(ConfigError, match="bogus"):
+        resolve(["run"], None, {"bogus": 1})
+    with pytest.raises(ConfigError, match="batch_size"):
+        resolve(["learner"], None, {"batch_size": "big"})
+    with pytest.raises(ConfigError, match="gamma"):
+        resolve(["learner"], _parse(["--gamma", "1.5"]))
+    with pytest.raises(ConfigError, match="mode"):
+        resolve(["zenoh"], _parse(["--mode", "satellite"]))
+
+
+def test_resolved_config_round_trips_through_toml(tmp_path):
+    import tomllib
+
+    c = resolve(["run", "env", "zenoh", "actor", "replay", "learner"])
+    text = to_toml(c)
+    again = resolve(["run", "env", "zenoh", "actor", "replay", "learner"], None, tomllib.loads(text))
+    assert again == c
+
+
+def test_cli_bad_flag_value_exits_2_naming_field(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--total-env-steps", "-5", "--run-dir", str(tmp_path)])
+    assert e.value.code == 2
+    assert "total_env_steps" in capsys.readouterr().err
+
+
+def test_every_subcommand_has_help():
+    parser = build_parser()
+    for cmd in ("train", "replay", "learner", "actor", "router"):
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args([cmd, "--help"])
+        assert e.value.code == 0
