@@ -1,0 +1,44 @@
+"""Fault tests with real processes: interrupting the job, killing components."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import wait_until
+from tests.e2e.helpers import processes_mentioning
+
+
+def _start_train(run_dir, *extra):
+    argv = [sys.executable, "-m", "common.cli", "train", "--env", "FetchReach-v4", "--total-env-steps", "10000000",
+            "--eval-every", "100000", "--run-dir", str(run_dir), "--log-every-s", "1", *extra]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _metrics_rows(run_dir):
+    p = run_dir / "metrics.csv"
+    return len(p.read_text().splitlines()) - 1 if p.exists() else 0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_interrupt_stops_every_process_and_keeps_a_checkpoint(tmp_path, sig):
+    run_dir = tmp_path / "run"
+    proc = _start_train(run_dir, "--actors", "2")
+    try:
+        wait_until(lambda: _metrics_rows(run_dir) >= 1, timeout=120, interval=0.2, what="training to start")
+        assert len(processes_mentioning(str(run_dir))) >= 4  # launcher, replay, learner, 2 actors
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode in (0, 130), out[-2000:]
+        assert "interrupted" in out
+        wait_until(lambda: processes_mentioning(str(run_dir)) == [], timeout=10, what="no process left behind")
+        assert (run_dir / "checkpoints" / "latest.pt").exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

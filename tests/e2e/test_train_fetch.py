@@ -1,0 +1,48 @@
+"""`coop train` as real processes on real Fetch: it learns, writes the contracted run directory, leaves nothing."""
+
+from __future__ import annotations
+
+import csv
+import tomllib
+
+import pytest
+
+from learner.metrics import read_metrics
+from tests.e2e.helpers import coop, final_row, processes_mentioning
+
+CONTRACT_COLUMNS = {
+    "wall_time_s", "env_steps", "episodes", "updates", "policy_version", "eval_success", "train_success",
+    "critic_loss", "actor_loss", "replay_size", "env_steps_per_s", "updates_per_s", "actors_alive",
+}
+BUDGET = 5000
+
+
+def _check_run_dir(run_dir, n_actors):
+    with open(run_dir / "metrics.csv") as fh:
+        header = next(csv.reader(fh))
+    assert CONTRACT_COLUMNS <= set(header)
+    rows = read_metrics(run_dir / "metrics.csv")
+    evals = [r for r in rows if r["eval_success"] is not None]
+    assert len(evals) >= BUDGET // 1000  # one per --eval-every plus the final
+    assert all(0.0 <= r["eval_success"] <= 1.0 for r in evals)
+    steps = [r["env_steps"] for r in evals]
+    assert steps == sorted(steps)
+    last = final_row(run_dir)
+    assert last["env_steps"] >= BUDGET and last["updates"] > 0 and last["policy_version"] > 1
+    assert last["actors_alive"] == n_actors
+    cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    assert cfg["env"]["env"] == "FetchReach-v4" and cfg["run"]["total_env_steps"] == BUDGET
+    assert (run_dir / "checkpoints" / "latest.pt").exists()
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert processes_mentioning(str(run_dir)) == []
+    return last
+
+
+@pytest.mark.parametrize("mode", [["--two-process"], ["--actors", "2"]], ids=["two-process", "two-actors"])
+def test_train_fetch_reach_learns(tmp_path, mode):
+    run_dir = tmp_path / "run"
+    proc = coop("train", *mode, "--env", "FetchReach-v4", "--total-env-steps", str(BUDGET), "--eval-every", "1000",
+                "--eval-episodes", "20", "--run-dir", str(run_dir), "--seed", "1", timeout=400)
+    assert "[coop] done" in proc.stdout
+    last = _check_run_dir(run_dir, n_actors=1 if "--two-process" in mode else 2)
+    assert last["eval_success"] >= 0.9, f"final eval success {last['eval_success']}"
