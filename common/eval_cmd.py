@@ -102,8 +102,11 @@ def run(args: argparse.Namespace) -> int:
         weights, state = weights_from_checkpoint(ckpt)
         policy = NumpyPolicy(weights)
         ck_env, options = state["env"], dict(state.get("env_options") or {})
-        meta = {"checkpoint": str(ckpt), "policy_version": int(state["policy_version"]),
-                "checkpoint_env_steps": int(state.get("env_steps", 0))}
+        meta = {
+            "checkpoint": str(ckpt),
+            "policy_version": int(state["policy_version"]),
+            "checkpoint_env_steps": int(state.get("env_steps", 0)),
+        }
     else:
         ck_env, options = _env_from_run_dir(args.run_dir)
     env_id = args.env or ck_env
@@ -133,7 +136,10 @@ def run(args: argparse.Namespace) -> int:
                     f"checkpoint's policy maps {in_dim} -> {out_dim} (trained on {ck_env})"
                 )
         what = "random policy" if policy is None else f"{ckpt} (policy_version {meta['policy_version']})"
-        print(f"[eval] {what} on {env_id}: {args.episodes} episode(s) of {spec.horizon} steps, seed {args.seed}", flush=True)
+        print(
+            f"[eval] {what} on {env_id}: {args.episodes} episode(s) of {spec.horizon} steps, seed {args.seed}",
+            flush=True,
+        )
         fps = args.fps or float(env.metadata.get("render_fps", 25))
         if args.video:
             video = _open_video(Path(args.video), fps)
@@ -149,7 +155,10 @@ def run(args: argparse.Namespace) -> int:
             for frame in res.frames:
                 video.append_data(frame)
                 n_frames += 1
-            print(f"[eval] episode {i + 1}/{args.episodes}: success={res.successes} return={res.mean_return:.1f}", flush=True)
+            print(
+                f"[eval] episode {i + 1}/{args.episodes}: success={res.successes} return={res.mean_return:.1f}",
+                flush=True,
+            )
     finally:
         if video is not None:
             video.close()

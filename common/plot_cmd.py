@@ -24,9 +24,11 @@ X_COLUMNS = {"steps": "env_steps", "time": "wall_time_s"}
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help=HELP, description=HELP)
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="Run directories (each with a metrics.csv).")
-    p.add_argument("--out", required=True, metavar="FILE.png", help="Image to write (format from the suffix).")
-    p.add_argument("--x", choices=sorted(X_COLUMNS), default="steps", help="x axis: env steps or wall time (default: steps).")
+    p.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="Run directories (each with a metrics.csv).")
+    p.add_argument("--out", metavar="FILE.png", help="Image to write (format from the suffix); required.")
+    p.add_argument(
+        "--x", choices=sorted(X_COLUMNS), default="steps", help="x axis: env steps or wall time (default: steps)."
+    )
     p.add_argument("--y", default="eval_success", help="metrics.csv column to plot (default: eval_success).")
     p.add_argument("--labels", nargs="+", help="One legend label per run (default: the run directory's name).")
     p.add_argument(
@@ -136,8 +138,14 @@ def plot_runs(
                 continue
             seen.add(rate)
             tag = "random policy" if len(dirs) == 1 else f"random policy, {label}"
-            ax.axhline(rate, linestyle="--", color=colours.get(label, "0.4"), alpha=0.7, linewidth=1.2,
-                       label=f"{tag} ({rate:.2f})")
+            ax.axhline(
+                rate,
+                linestyle="--",
+                color=colours.get(label, "0.4"),
+                alpha=0.7,
+                linewidth=1.2,
+                label=f"{tag} ({rate:.2f})",
+            )
 
     if title is None:
         envs = sorted({e for e in (_run_env(d) for d in dirs) if e})
@@ -152,12 +160,18 @@ def plot_runs(
     if ax.lines:
         ax.legend(loc="best", fontsize="small")
     if x == "steps":
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4), useMathText=True)
+        from matplotlib.ticker import EngFormatter
+
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 200k, 1.5M
+    if ax.lines:
+        ax.set_xlim(left=0)
     fig.tight_layout()
     return fig
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.run_dirs or not args.out:
+        raise ValueError("give one RUN_DIR or more and --out FILE.png")
     fig = plot_runs(
         args.run_dirs,
         x=args.x,

@@ -96,45 +96,67 @@ def _fmt_rate(v: Any) -> str:
 
 
 class ProgressState:
-    """What the bar shows, folded from successive progress lines (pure: no terminal involved)."""
+    """What the bar shows, folded from successive progress lines (pure: no terminal involved).
 
-    def __init__(self) -> None:
+    Rates are derived from the counters over the last `window_s` seconds of the learner's clock rather than taken
+    from single rows: rows written for an evaluation carry the env steps (and wall time) of when the evaluation
+    started, so one row's rate can read 0 right next to a burst."""
+
+    def __init__(self, window_s: float = 30.0) -> None:
+        self.window_s = window_s
         self.total: int | None = None
         self.env_steps = 0
-        self.env_steps_per_s: float | None = None
-        self.updates_per_s: float | None = None
+        self.updates = 0
         self.eval_success: float | None = None
         self.eval_at: int | None = None
         self.actors_alive: int | None = None
-        self._first: tuple[float, int] | None = None  # (wall_time_s, env_steps) of the first row
-        self._last_wall: float | None = None
+        self.row_env_steps_per_s: float | None = None
+        self.row_updates_per_s: float | None = None
+        self._points: list[tuple[float, int, int]] = []  # (wall_time_s, env_steps, updates), counters kept monotone
 
     def update(self, f: dict[str, Any]) -> None:
-        self.total = int(f["total_env_steps"]) if isinstance(f.get("total_env_steps"), (int, float)) else self.total
-        steps = f.get("env_steps")
-        if isinstance(steps, (int, float)):
-            self.env_steps = int(steps)
-        wall = f.get("wall_time_s")
-        if isinstance(wall, (int, float)):
-            self._last_wall = float(wall)
-            if self._first is None:
-                self._first = (float(wall), self.env_steps)
-        for key in ("env_steps_per_s", "updates_per_s", "actors_alive"):
-            if isinstance(f.get(key), (int, float)):
-                setattr(self, key, f[key])
-        if isinstance(f.get("eval_success"), (int, float)):
-            self.eval_success, self.eval_at = float(f["eval_success"]), self.env_steps
+        num = lambda k: f[k] if isinstance(f.get(k), (int, float)) else None  # noqa: E731
+        if num("total_env_steps") is not None:
+            self.total = int(f["total_env_steps"])
+        if num("env_steps") is not None:
+            self.env_steps = max(self.env_steps, int(f["env_steps"]))
+        if num("updates") is not None:
+            self.updates = max(self.updates, int(f["updates"]))
+        if num("actors_alive") is not None:
+            self.actors_alive = int(f["actors_alive"])
+        self.row_env_steps_per_s = (
+            num("env_steps_per_s") if num("env_steps_per_s") is not None else self.row_env_steps_per_s
+        )
+        self.row_updates_per_s = num("updates_per_s") if num("updates_per_s") is not None else self.row_updates_per_s
+        if num("eval_success") is not None:
+            self.eval_success, self.eval_at = float(f["eval_success"]), int(f.get("env_steps") or self.env_steps)
+        wall = num("wall_time_s")
+        # Evaluation rows are stamped with the time their policy snapshot was taken, which can be older than the
+        # row before: only rows that move the clock forward feed the rates.
+        if wall is not None and (not self._points or wall > self._points[-1][0]):
+            self._points.append((float(wall), self.env_steps, self.updates))
+            while len(self._points) > 2 and self._points[-1][0] - self._points[1][0] >= self.window_s:
+                self._points.pop(0)
 
-    def mean_rate(self) -> float | None:
-        """Env steps/s since the first row: steadier than one row's rate, for the ETA."""
-        if self._first is None or self._last_wall is None or self._last_wall <= self._first[0]:
-            return self.env_steps_per_s or None
-        rate = (self.env_steps - self._first[1]) / (self._last_wall - self._first[0])
-        return rate if rate > 0 else (self.env_steps_per_s or None)
+    def _rate(self, i: int) -> float | None:
+        if len(self._points) < 2 or self._points[-1][0] - self._points[0][0] <= 0:
+            return None
+        (t0, *c0), (t1, *c1) = self._points[0], self._points[-1]
+        return (c1[i] - c0[i]) / (t1 - t0)
+
+    @property
+    def env_steps_per_s(self) -> float | None:
+        r = self._rate(0)
+        return r if r is not None else self.row_env_steps_per_s
+
+    @property
+    def updates_per_s(self) -> float | None:
+        r = self._rate(1)
+        return r if r is not None else self.row_updates_per_s
 
     def eta_s(self) -> float | None:
-        rate = self.mean_rate()
-        if self.total is None or not rate:
+        rate = self.env_steps_per_s
+        if self.total is None or not rate or rate <= 0:
             return None
         return max(0, self.total - self.env_steps) / rate
 
@@ -161,8 +183,9 @@ class RichProgress:
             console=self.console,
             transient=False,
         )
-        self._task = self._progress.add_task("train", total=None, steps="waiting for the learner", rates="",
-                                             eval="-", eta="-:--:--")
+        self._task = self._progress.add_task(
+            "train", total=None, steps="waiting for the learner", rates="", eval="-", eta="-:--:--"
+        )
         self._progress.start()
         self._closed = False
 
@@ -179,7 +202,7 @@ class RichProgress:
             if fields.get("eval_success") is not None:
                 what = "final evaluation" if fields.get("final") else "eval"
                 self._progress.console.print(
-                    f"[learner] {what} @ {st.env_steps:,} env steps: success {st.eval_success:.2f} "
+                    f"[learner] {what} @ {st.eval_at:,} env steps: success {st.eval_success:.2f} "
                     f"(policy v{fields.get('policy_version', '?')}, {_fmt_duration(fields.get('wall_time_s'))})",
                     markup=False,
                     highlight=False,

@@ -20,6 +20,7 @@ robosuite's `_check_success()` is reported as ``info["robosuite_success"]``. See
 from __future__ import annotations
 
 import copy
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,10 +78,17 @@ def controller_configs(controller: str, robots: list[str], action_frame: str = "
     part = load_part_controller_config(default_controller=name.upper())
     part["input_ref_frame"] = action_frame
     configs = []
-    for robot in robots:
-        if robot not in REGISTERED_ROBOTS:
-            raise ValueError(f"robots: unknown robot {robot!r}")
-        configs.append(refactor_composite_controller_config(copy.deepcopy(part), robot, REGISTERED_ROBOTS[robot].arms))
+    logger = logging.getLogger("robosuite_logs")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))  # robosuite logs every config file it loads at INFO
+    try:
+        for robot in robots:
+            if robot not in REGISTERED_ROBOTS:
+                raise ValueError(f"robots: unknown robot {robot!r}")
+            arms = REGISTERED_ROBOTS[robot].arms
+            configs.append(refactor_composite_controller_config(copy.deepcopy(part), robot, arms))
+    finally:
+        logger.setLevel(level)
     return configs
 
 
@@ -407,10 +415,13 @@ def make_robosuite_env(
 
     `robots`: robosuite robot names (default one Panda for Lift, two Pandas "opposed" for TwoArmLift). `controller`:
     "osc_position" (per arm dx, dy, dz, grip: 4-D, like Fetch) or "osc_pose" (dx, dy, dz, dax, day, daz, grip: 7-D).
-    `horizon`: episode length in steps (default 50 for Lift, 100 for TwoArmLift, at `control_freq` 20 Hz: 2.5 s and
-    5 s). `held_arms`: arm indices whose action slice is forced to zero (the arm holds still; single-arm mode).
-    `render_mode="rgb_array"`: `render()` returns an HxWx3 uint8 frame (keywords render_camera, render_width,
-    render_height). Goal keywords: those of `TaskConfig`. Any other keyword goes to `robosuite.make`.
+    `horizon`: episode length in steps (default 100 for both: 5 s at 20 Hz; a scripted grasp-and-carry needs 40 to
+    50 steps, as the OSC-driven hand moves at most ~1.2 cm per step). `held_arms`: arm indices whose action slice is
+    forced to zero (the arm holds still; single-arm mode). `seed`: seeds robosuite's generator and the goal sampler
+    (`reset(seed=k)` reseeds both). `render_mode="rgb_array"`: `render()` returns an HxWx3 uint8 frame (keywords
+    render_camera, render_width, render_height; needs an off-screen GL, e.g. MUJOCO_GL=osmesa). `action_frame`:
+    "world" (default) or "base" (see `controller_configs`). Keywords of `TaskConfig` set goals and start states; any
+    other keyword goes to the robosuite task constructor (as `robosuite.make` would).
     """
     if task not in TASKS:
         raise ValueError(f"robosuite: unknown task {task!r} (known: {', '.join(TASKS)})")
@@ -420,13 +431,22 @@ def make_robosuite_env(
     horizon = int(horizon) if horizon else DEFAULT_HORIZON[task]
     if horizon <= 0:
         raise ValueError(f"horizon: must be positive, got {horizon}")
+    spec_kwargs = dict(task=task, robots=robots, controller=controller, control_freq=control_freq, horizon=horizon)
+    spec_kwargs.update(held_arms=tuple(held_arms), **extra)
     config_keys = set(TaskConfig.__dataclass_fields__)
     config = TaskConfig(**{k: extra.pop(k) for k in list(extra) if k in config_keys})
     render = {k: extra.pop(k, v) for k, v in RENDER_DEFAULTS.items()}
     action_frame = extra.pop("action_frame", "world")
+    configs = controller_configs(controller, robots, action_frame)  # validates robots and controller
+    from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
+
+    n_arms = sum(len(REGISTERED_ROBOTS[r].arms) for r in robots)
+    bad = [i for i in held_arms if not 0 <= int(i) < n_arms]
+    if bad:
+        raise ValueError(f"held_arms: {bad} out of range ({task} with {robots} has {n_arms} arms)")
     kwargs: dict[str, Any] = dict(
         robots=robots,
-        controller_configs=controller_configs(controller, robots, action_frame),
+        controller_configs=configs,
         control_freq=control_freq,
         horizon=horizon,
         ignore_done=True,
@@ -443,14 +463,19 @@ def make_robosuite_env(
     if task == "TwoArmLift":
         _adjust_two_arm_start(rs_env, config)
     env = RobosuiteGoalEnv(
-        task, rs_env, horizon=horizon, held_arms=tuple(held_arms), config=config, render_mode=render_mode, seed=seed,
+        task,
+        rs_env,
+        horizon=horizon,
+        held_arms=tuple(held_arms),
+        config=config,
+        render_mode=render_mode,
+        seed=seed,
         **render,
     )
     env.spec = GymEnvSpec(
         id=f"robosuite:{task}",
         entry_point="common.robosuite_envs:make_robosuite_env",
         max_episode_steps=horizon,
-        kwargs={"task": task, "robots": robots, "controller": controller, "control_freq": control_freq,
-                "horizon": horizon, "held_arms": tuple(held_arms)},
+        kwargs=spec_kwargs,
     )
     return env

@@ -83,6 +83,7 @@ class _EvalJob:
     policy_version: int
     weights: Weights
     seed: int
+    wall_time_s: float  # when the snapshot was taken: the row reports the policy's time, not the evaluation's end
 
 
 class Evaluator:
@@ -171,6 +172,7 @@ class Learner:
         self.start_wall = time.monotonic()
         self.elapsed_offset = 0.0
         self._losses: list[tuple[float, float, float]] = []
+        self._recent_losses = (float("nan"), float("nan"))
         self.last_eval_success = float("nan")
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         if self.cfg.resume:
@@ -221,6 +223,7 @@ class Learner:
         rew = torch.from_numpy(np.array(batch["rewards"], np.float32)).to(dev)
         r = self.agent.update(og, act, rew, nog)
         self._losses.append((r.critic_loss, r.actor_loss, r.q_mean))
+        self._recent_losses = (r.critic_loss, r.actor_loss)
         self.updates += 1
         if self.updates % self.cfg.target_update_every == 0:
             self.agent.update_targets()
@@ -248,12 +251,12 @@ class Learner:
             now = time.monotonic()
             if self.status.env_steps >= next_eval and self.status.env_steps < run.total_env_steps:
                 self.evaluator.submit(
-                    _EvalJob(self.status.env_steps, self.policy_version, self.current_weights(), self._eval_seed())
+                    _EvalJob(self.status.env_steps, self.policy_version, self.current_weights(), self._eval_seed(), self.wall_time())
                 )
                 next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
             while not self.evaluator.results.empty():
                 job, res = self.evaluator.results.get()
-                last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates)
+                last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates, wall_time_s=job.wall_time_s)
             if now >= next_log:
                 last_row_t, last_row_steps, last_row_updates = self._row(self.status.env_steps, self.policy_version, None, last_row_t, last_row_steps, last_row_updates)
                 next_log = now + run.log_every_s
@@ -273,20 +276,21 @@ class Learner:
         self.evaluator.wait_idle(timeout=120.0)
         while not self.evaluator.results.empty():
             job, res = self.evaluator.results.get()
-            last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates)
+            last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates, wall_time_s=job.wall_time_s)
         res = self.evaluator.evaluate_now(w, self._eval_seed())
         self._row(self.status.env_steps, self.policy_version, res, last_row_t, last_row_steps, last_row_updates, final=True)
         self.save_checkpoint()
         self._publish_stats()
         self.session.put(key_control(self.run_id), Control("stop", "budget reached").encode())
 
-    def _row(self, env_steps, version, res: EvalResult | None, t0, steps0, updates0, final: bool = False):
+    def _row(self, env_steps, version, res: EvalResult | None, t0, steps0, updates0, final: bool = False,
+             wall_time_s: float | None = None):
         now = time.monotonic()
         dt = max(1e-9, now - t0)
         losses = np.array(self._losses) if self._losses else np.full((1, 3), np.nan)
         self._losses = []
         row = {
-            "wall_time_s": round(self.wall_time(), 3),
+            "wall_time_s": round(self.wall_time() if wall_time_s is None else wall_time_s, 3),
             "env_steps": env_steps,
             "episodes": self.status.episodes,
             "updates": self.updates,
@@ -330,6 +334,8 @@ class Learner:
             "env_steps": self.status.env_steps,
             "total_env_steps": self.run_cfg.total_env_steps,
             "eval_success": self.last_eval_success,
+            "critic_loss": self._recent_losses[0],
+            "actor_loss": self._recent_losses[1],
             "wall_time_s": self.wall_time(),
             "device": str(self.device),
         }

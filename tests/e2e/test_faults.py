@@ -42,3 +42,28 @@ def test_interrupt_stops_every_process_and_keeps_a_checkpoint(tmp_path, sig):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_killed_actor_is_reported_and_the_run_finishes(tmp_path):
+    from tests.e2e.helpers import final_row
+
+    run_dir = tmp_path / "run"
+    argv = [sys.executable, "-m", "common.cli", "train", "--env", "FetchReach-v4", "--actors", "2", "--total-env-steps",
+            "3000", "--eval-every", "1000", "--eval-episodes", "5", "--run-dir", str(run_dir), "--log-every-s", "1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        wait_until(lambda: _metrics_rows(run_dir) >= 1, timeout=120, interval=0.2, what="training to start")
+        victim = [p for p in processes_mentioning(str(run_dir)) if " actor " in p and "--actor-id 1" in p]
+        assert len(victim) == 1
+        os.kill(int(victim[0].split(":")[0]), signal.SIGKILL)
+        out, _ = proc.communicate(timeout=300)
+        assert proc.returncode == 0, out[-3000:]
+        assert "actor1 exited with -9" in out and "continuing with 1 actor(s)" in out
+        last = final_row(run_dir)
+        assert last["env_steps"] >= 3000 and last["actors_alive"] == 1
+        assert processes_mentioning(str(run_dir)) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

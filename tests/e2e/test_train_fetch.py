@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import csv
-import tomllib
 
 import pytest
+import tomllib
 
 from learner.metrics import read_metrics
 from tests.e2e.helpers import coop, final_row, processes_mentioning

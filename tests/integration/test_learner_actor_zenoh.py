@@ -59,8 +59,8 @@ def test_actor_streams_real_episodes_and_takes_new_weights(zenoh_pair, fetch):
         b = svc.buffer
         assert np.all(np.abs(b.obs[: b.n_episodes, :, :3] - b.achieved_goal[: b.n_episodes]) < 1e-6)
         # publish weights from a learner-shaped actor network: the actor switches to them
-        from common.normalizer import Normalizer
         from common.messages import Weights
+        from common.normalizer import Normalizer
         from learner.networks import Actor
 
         net = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, 64, 3)

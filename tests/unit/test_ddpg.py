@@ -50,7 +50,7 @@ def test_update_lowers_critic_loss_on_fixed_batch():
     assert last < 0.1 * first
     before = [p.clone() for p in agent.critic_target.parameters()]
     agent.update_targets()
-    assert any(not torch.equal(x, y) for x, y in zip(before, agent.critic_target.parameters()))
+    assert any(not torch.equal(x, y) for x, y in zip(before, agent.critic_target.parameters(), strict=False))
 
 
 def test_numpy_policy_matches_torch_actor():

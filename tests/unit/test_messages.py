@@ -6,8 +6,8 @@ import pytest
 
 from common.messages import (
     SCHEMA_VERSION,
-    BatchRequest,
     Batches,
+    BatchRequest,
     Control,
     Episodes,
     MessageError,
@@ -25,7 +25,7 @@ from tests.conftest import make_episodes
 def _weights(obs_dim=4, goal_dim=3, act_dim=2, hidden=8):
     rng = np.random.default_rng(0)
     dims = [obs_dim + goal_dim, hidden, hidden, act_dim]
-    layers = [(rng.standard_normal((o, i)).astype(np.float32), rng.standard_normal(o).astype(np.float32)) for i, o in zip(dims[:-1], dims[1:])]
+    layers = [(rng.standard_normal((o, i)).astype(np.float32), rng.standard_normal(o).astype(np.float32)) for i, o in zip(dims[:-1], dims[1:], strict=False)]
     return Weights(7, layers, np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32), np.zeros(goal_dim, np.float32), np.ones(goal_dim, np.float32))
 
 
@@ -47,7 +47,7 @@ def test_weights_batches_stats_control_round_trip():
     w = _weights()
     d = Weights.decode(w.encode())
     assert d.policy_version == 7 and len(d.layers) == 3
-    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(d.layers, w.layers))
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(d.layers, w.layers, strict=False))
     b = Batches(*(np.zeros((2, 4, k), np.float32) for k in (4, 3, 2)), np.zeros((2, 4), np.float32), np.zeros((2, 4, 4), np.float32), ReplayStatus(env_steps=5))
     db = Batches.decode(b.encode())
     assert db.rewards.shape == (2, 4) and db.status.env_steps == 5

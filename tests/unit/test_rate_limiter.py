@@ -48,7 +48,7 @@ def test_service_holds_sampling_to_the_ratio(tiny_spec):
     assert svc.sample(8, timeout=0.01) is None  # empty
     svc.insert(make_episodes(2, tiny_spec.horizon))  # 20 transitions: 10 beyond the minimum -> 40 samples
     got = 0
-    while (b := svc.sample(8, timeout=0.01)) is not None:
+    while svc.sample(8, timeout=0.01) is not None:
         got += 8
     assert got == 40
     assert svc.insert_allowed()
