@@ -43,7 +43,9 @@ def result_record(name: str, result: dict) -> dict:
         except (TypeError, ValueError, ZeroDivisionError):
             ratio = None
     extra = {k: v for k, v in result.items() if k not in ("bench", "value", "baseline", "ratio", "unit")}
-    return _clean({"bench": name, "value": value, "baseline": baseline, "ratio": ratio, "unit": result["unit"], **extra})
+    return _clean(
+        {"bench": name, "value": value, "baseline": baseline, "ratio": ratio, "unit": result["unit"], **extra}
+    )
 
 
 def _find(name: str):

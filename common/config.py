@@ -38,10 +38,11 @@ class RunConfig:
     total_env_steps: int = _f(5000, "Training budget in env steps (transitions inserted into replay).")
     eval_every: int = _f(1000, "Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = _f(10, "Episodes per evaluation.")
-    actors: int = _f(2, "Number of actor processes (`coop train`).")
+    actors: int = _f(1, "Number of actor processes (`coop train`; on 2 cores one actor with 2 envs is fastest).")
     two_process: bool = _f(False, "Local two-process test mode: replay server + learner in one process, one actor.")
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")
     start_timeout_s: float = _f(120.0, "Seconds to wait for components to come up before giving up.")
+    launch_time: float = _f(0.0, "Unix time the job was launched; wall_time_s counts from it (0: from learner start).")
 
     def validate(self) -> None:
         _positive(self, "total_env_steps", "eval_every", "eval_episodes", "actors")

@@ -101,6 +101,7 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     port = free_tcp_port()
     hub = f"tcp/127.0.0.1:{port}"
     cfgs["zenoh"].listen, cfgs["zenoh"].connect = [], []
+    run.launch_time = time.time()  # the learner's wall_time_s counts from here, so times include start-up
     write_run_config(cfgs, run_dir, run_id)
     (run_dir / "endpoint.txt").write_text(hub + "\n")
     (run_dir / "logs").mkdir(exist_ok=True)

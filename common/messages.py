@@ -8,6 +8,7 @@ server can reject and count a bad message instead of crashing or corrupting its 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -90,7 +91,7 @@ def unpack_array(
         raise MessageError(f"{name}: {len(shape)} dims where {ndim} were expected")
     if not isinstance(data, bytes):
         raise MessageError(f"{name}: data is not bytes")
-    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dt).itemsize
+    expected = math.prod(shape) * np.dtype(dt).itemsize
     if expected != len(data):
         raise MessageError(f"{name}: {len(data)} bytes for shape {shape} of {dt} ({expected} expected)")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)

@@ -232,6 +232,9 @@ class Learner:
 
     # ------------------------------------------------------------------ the loop
     def wall_time(self) -> float:
+        """Seconds since the job was launched (`coop train` passes its launch time), else since this learner began."""
+        if self.run_cfg.launch_time > 0 and not self.cfg.resume:
+            return time.time() - self.run_cfg.launch_time
         return self.elapsed_offset + time.monotonic() - self.start_wall
 
     def run(self) -> None:

@@ -1,0 +1,27 @@
+"""`coop train --env robosuite:Lift` with a small budget produces a valid run directory, as real processes."""
+
+from __future__ import annotations
+
+import tomllib
+
+from learner.metrics import read_metrics
+from tests.e2e.helpers import coop, final_row, processes_mentioning
+
+
+def test_train_robosuite_lift_small_budget(tmp_path):
+    run_dir = tmp_path / "lift"
+    coop("train", "--env", "robosuite:Lift", "--actors", "1", "--envs-per-actor", "2", "--total-env-steps", "400",
+         "--eval-every", "200", "--eval-episodes", "2", "--run-dir", str(run_dir), timeout=400)
+    last = final_row(run_dir)
+    assert last["env_steps"] >= 400 and last["updates"] > 0 and last["eval_success"] is not None
+    cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    assert cfg["env"]["env"] == "robosuite:Lift"
+    rows = read_metrics(run_dir / "metrics.csv")
+    assert all(r["replay_rejected"] == 0 for r in rows)
+    assert (run_dir / "checkpoints" / "latest.pt").exists()
+    assert processes_mentioning(str(run_dir)) == []
+    # the checkpoint evaluates with `coop eval`
+    import json
+
+    out = coop("eval", "--run-dir", str(run_dir), "--episodes", "1", timeout=200).stdout.strip().splitlines()[-1]
+    assert json.loads(out)["episodes"] == 1

@@ -1,0 +1,79 @@
+"""`python -m benchmarks`: the listing, and the contract that a run's last line is one JSON record."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.__main__ import result_record
+
+ROOT = Path(__file__).resolve().parents[2]
+EXPECTED = {
+    "actor_overhead",
+    "replay_ingest",
+    "replay_sample",
+    "learner_feed",
+    "weights_broadcast",
+    "end_to_end",
+    "time_to_success",
+}
+
+
+def _bench(*args: str, timeout: float) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "benchmarks", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_list_names_every_benchmark_with_a_description():
+    p = _bench("--list", timeout=120)
+    assert p.returncode == 0, p.stderr
+    listed = {}
+    for line in p.stdout.splitlines():
+        name, _, description = line.partition(" ")
+        listed[name] = description.strip()
+    assert EXPECTED <= set(listed), p.stdout
+    assert all(listed[name] for name in EXPECTED)
+    assert not any(name.startswith("_") for name in listed)
+
+
+def test_an_unknown_name_is_a_usage_error():
+    p = _bench("no_such_benchmark", timeout=120)
+    assert p.returncode == 2
+    assert "no_such_benchmark" in p.stderr
+
+
+def test_record_puts_bench_first_and_computes_the_ratio():
+    rec = result_record("x", {"value": 3.0, "baseline": 4.0, "unit": "things/s", "extra": 1})
+    assert list(rec)[:5] == ["bench", "value", "baseline", "ratio", "unit"]
+    assert rec["bench"] == "x" and rec["ratio"] == pytest.approx(0.75) and rec["extra"] == 1
+
+
+def test_record_keeps_a_given_ratio_and_turns_non_finite_numbers_into_null():
+    rec = result_record("x", {"value": math.nan, "baseline": 0.0, "unit": "s", "ratio": None, "n": [math.inf, 1.0]})
+    assert rec["value"] is None and rec["ratio"] is None and rec["n"] == [None, 1.0]
+    json.dumps(rec, allow_nan=False)
+    assert result_record("x", {"value": 1.0, "baseline": 2.0, "unit": "s", "ratio": 5.0})["ratio"] == 5.0
+
+
+def test_record_requires_value_baseline_and_unit():
+    with pytest.raises(ValueError, match="value, baseline and unit"):
+        result_record("x", {"value": 1.0, "unit": "s"})
+
+
+def test_a_quick_run_prints_readable_lines_then_the_json_record_last():
+    # weights_broadcast --quick is the cheapest real benchmark (about 10 s): real Zenoh, real child processes.
+    p = _bench("weights_broadcast", "--quick", timeout=180)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) >= 2 and lines[0].startswith("[weights_broadcast]")
+    rec = json.loads(lines[-1])
+    assert rec["bench"] == "weights_broadcast"
+    assert {"value", "baseline", "ratio", "unit"} <= set(rec)
+    assert rec["value"] > 0 and rec["baseline"] > 0
+    assert rec["ratio"] == pytest.approx(rec["value"] / rec["baseline"])
