@@ -26,6 +26,8 @@ def make_env(env_id: str, **options: Any):
         return make_robosuite_env(env_id[len(ROBOSUITE_PREFIX) :], **options)
     if env_id.startswith("Fetch"):
         import gymnasium as gym
+
+        _quiet_gymnasium_robotics_import()
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
@@ -43,6 +45,17 @@ def make_env(env_id: str, **options: Any):
             raise ValueError(f"env: cannot make {env_id!r}: {e}") from None
         return speed_up_fetch(env) if fast_obs else env
     raise ValueError(f"env: unknown environment id {env_id!r} (known: {', '.join(FETCH_IDS)}, robosuite:Lift, robosuite:TwoArmLift)")
+
+
+def _quiet_gymnasium_robotics_import() -> None:
+    """gymnasium-robotics prints a notice about Adroit reward versions to stderr on import, in every process; it does
+    not concern the Fetch tasks, so drop it before the first import."""
+    try:
+        import farama_notifications
+
+        farama_notifications.notifications.pop("gymnasium_robotics", None)
+    except ImportError:
+        pass
 
 
 class _CachedJointUtils:

@@ -173,6 +173,8 @@ class Learner:
         self.elapsed_offset = 0.0
         self._losses: list[tuple[float, float, float]] = []
         self._recent_losses = (float("nan"), float("nan"))
+        self._rates_from = (time.monotonic(), 0, 0)  # (time, env_steps, updates) at the previous metrics row
+        self._last_numbered = -1  # checkpoint_every periods already saved as step-numbered checkpoints
         self.last_eval_success = float("nan")
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         if self.cfg.resume:
@@ -241,7 +243,7 @@ class Learner:
         run = self.run_cfg
         self.publish_weights()
         next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
-        last_row_t, last_row_steps, last_row_updates = time.monotonic(), self.status.env_steps, self.updates
+        self._rates_from = (time.monotonic(), self.status.env_steps, self.updates)
         next_log = time.monotonic() + run.log_every_s
         next_stats = 0.0
         while not self.stop.is_set():
@@ -257,38 +259,41 @@ class Learner:
                     _EvalJob(self.status.env_steps, self.policy_version, self.current_weights(), self._eval_seed(), self.wall_time())
                 )
                 next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
-            while not self.evaluator.results.empty():
-                job, res = self.evaluator.results.get()
-                last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates, wall_time_s=job.wall_time_s)
+            self._drain_evaluations()
             if now >= next_log:
-                last_row_t, last_row_steps, last_row_updates = self._row(self.status.env_steps, self.policy_version, None, last_row_t, last_row_steps, last_row_updates)
+                self._row(self.status.env_steps, self.policy_version, None)
                 next_log = now + run.log_every_s
             if now >= next_stats:
                 self._publish_stats()
                 next_stats = now + 1.0
             if self.status.env_steps >= run.total_env_steps:
                 break
-        self.finish(last_row_t, last_row_steps, last_row_updates)
+        self.finish()
 
     def _eval_seed(self) -> int:
         return self.run_cfg.seed * 1_000_003 + 10_000 + self.status.env_steps
 
-    def finish(self, last_row_t: float, last_row_steps: int, last_row_updates: int) -> None:
+    def _drain_evaluations(self) -> None:
+        while not self.evaluator.results.empty():
+            job, res = self.evaluator.results.get()
+            self._row(job.env_steps, job.policy_version, res, wall_time_s=job.wall_time_s)
+
+    def finish(self) -> None:
         """Final evaluation (synchronous), final row, checkpoint, then tell every component to stop."""
         w = self.publish_weights()
         self.evaluator.wait_idle(timeout=120.0)
-        while not self.evaluator.results.empty():
-            job, res = self.evaluator.results.get()
-            last_row_t, last_row_steps, last_row_updates = self._row(job.env_steps, job.policy_version, res, last_row_t, last_row_steps, last_row_updates, wall_time_s=job.wall_time_s)
+        self._drain_evaluations()
         res = self.evaluator.evaluate_now(w, self._eval_seed())
-        self._row(self.status.env_steps, self.policy_version, res, last_row_t, last_row_steps, last_row_updates, final=True)
+        self._row(self.status.env_steps, self.policy_version, res, final=True)
         self.save_checkpoint()
         self._publish_stats()
         self.session.put(key_control(self.run_id), Control("stop", "budget reached").encode())
 
-    def _row(self, env_steps, version, res: EvalResult | None, t0, steps0, updates0, final: bool = False,
-             wall_time_s: float | None = None):
+    def _row(self, env_steps: int, version: int, res: EvalResult | None, final: bool = False,
+             wall_time_s: float | None = None) -> None:
+        """Append one metrics.csv row; rates are measured since the previous row."""
         now = time.monotonic()
+        t0, steps0, updates0 = self._rates_from
         dt = max(1e-9, now - t0)
         losses = np.array(self._losses) if self._losses else np.full((1, 3), np.nan)
         self._losses = []
@@ -317,8 +322,8 @@ class Learner:
         self.metrics.write(row)
         self._print_progress(row)
         if res is not None or final:
-            self.save_checkpoint(numbered=(self.updates // self.cfg.checkpoint_every) > getattr(self, "_last_numbered", -1))
-        return now, self.status.env_steps, self.updates
+            self.save_checkpoint(numbered=(self.updates // self.cfg.checkpoint_every) > self._last_numbered)
+        self._rates_from = (now, self.status.env_steps, self.updates)
 
     @staticmethod
     def _finite(x: np.ndarray) -> bool:
