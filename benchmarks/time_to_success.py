@@ -1,9 +1,8 @@
 """Wall-clock time and env steps until evaluation success reaches a threshold.
 
 Value: `coop train --actors 2 --env FetchReach-v4` (eval every 500 env steps, 20 episodes): seconds from the launch
-to the first metrics row with eval_success >= 0.95 (the row is written when that evaluation finishes): its
-wall_time_s plus the time from the launch to the learner's start, when that clock starts (the actors may already be
-acting then).
+to the first metrics row with eval_success >= 0.95: its wall_time_s, which counts from the launch and is stamped
+when the evaluated policy snapshot was taken.
 Baseline: the single-process classic loop (`benchmarks._common.classic_loop`, as in end_to_end) on FetchReach with the
 same evaluation schedule, stopped at its first evaluation >= 0.95; its acting + learning time (the evaluations, which
 the distributed learner runs in a background thread, are left out, which favours the baseline).
@@ -14,7 +13,6 @@ existing run's DIR/metrics.csv instead of training again.
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
@@ -60,7 +58,7 @@ def reach_distributed() -> dict:
     if tr.rc != 0 or not tr.rows:
         raise RuntimeError(f"coop train on {FETCH_REACH} failed (exit {tr.rc})")
     wall, steps = time_to_threshold(tr.rows, REACH_THRESHOLD)
-    offset = 0.0 if math.isnan(tr.learner_start_s) else tr.learner_start_s
+    offset = 0.0  # metrics.csv's wall_time_s counts from the launch (RunConfig.launch_time)
     evals = [
         (int(r["env_steps"]), round(r["wall_time_s"], 1), r["eval_success"])
         for r in tr.rows
@@ -70,7 +68,7 @@ def reach_distributed() -> dict:
     say(
         NAME,
         f"coop train --actors 2, {FETCH_REACH}: {REACH_THRESHOLD:.0%} at {offset + wall:.1f} s from the launch "
-        f"({wall:.1f} s on the learner's clock, which starts {offset:.1f} s in), {steps:.0f} env steps; "
+        f"(the learner printed its first line {tr.learner_start_s:.1f} s in), {steps:.0f} env steps; "
         f"the whole {REACH_BUDGET}-step run took {tr.wall_s:.1f} s",
     )
     return {
@@ -130,7 +128,7 @@ def push(rows_from: str | None) -> dict:
         ]
         tr = run_coop_train(flags, 4 * 3600.0, NAME)
         rows = tr.rows
-        offset = 0.0 if math.isnan(tr.learner_start_s) else tr.learner_start_s
+        offset = 0.0  # wall_time_s counts from the launch
     out = {}
     for thr in (0.5, 0.9):
         wall, steps = time_to_threshold(rows, thr)
