@@ -98,6 +98,10 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     run = cfgs["run"]
     run_id = run.run_id or new_run_id()
     run_dir = Path(run.run_dir or os.path.join("runs", run_id))
+    if (run_dir / "metrics.csv").exists() and not cfgs["learner"].resume:
+        print(f"coop train: error: run_dir: {run_dir} already holds a run; pass --resume to continue it or choose "
+              "another --run-dir", file=sys.stderr, flush=True)
+        return 2
     port = free_tcp_port()
     hub = f"tcp/127.0.0.1:{port}"
     cfgs["zenoh"].listen, cfgs["zenoh"].connect = [], []

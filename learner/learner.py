@@ -171,6 +171,7 @@ class Learner:
         self.status = ReplayStatus()
         self.start_wall = time.monotonic()
         self.elapsed_offset = 0.0
+        self.env_steps_offset = 0
         self._losses: list[tuple[float, float, float]] = []
         self._recent_losses = (float("nan"), float("nan"))
         self._rates_from = (time.monotonic(), 0, 0)  # (time, env_steps, updates) at the previous metrics row
@@ -233,6 +234,11 @@ class Learner:
             self.publish_weights()
 
     # ------------------------------------------------------------------ the loop
+    @property
+    def env_steps(self) -> int:
+        """Env steps of the whole run: the replay server's count plus what a resumed checkpoint had already done."""
+        return self.env_steps_offset + self.status.env_steps
+
     def wall_time(self) -> float:
         """Seconds since the job was launched (`coop train` passes its launch time), else since this learner began."""
         if self.run_cfg.launch_time > 0 and not self.cfg.resume:
@@ -242,8 +248,8 @@ class Learner:
     def run(self) -> None:
         run = self.run_cfg
         self.publish_weights()
-        next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
-        self._rates_from = (time.monotonic(), self.status.env_steps, self.updates)
+        next_eval = (self.env_steps // run.eval_every + 1) * run.eval_every
+        self._rates_from = (time.monotonic(), self.env_steps, self.updates)
         next_log = time.monotonic() + run.log_every_s
         next_stats = 0.0
         while not self.stop.is_set():
@@ -254,24 +260,24 @@ class Learner:
             elif self.replay_status_fn is not None:
                 self.status = self.replay_status_fn()
             now = time.monotonic()
-            if self.status.env_steps >= next_eval and self.status.env_steps < run.total_env_steps:
+            if self.env_steps >= next_eval and self.env_steps < run.total_env_steps:
                 self.evaluator.submit(
-                    _EvalJob(self.status.env_steps, self.policy_version, self.current_weights(), self._eval_seed(), self.wall_time())
+                    _EvalJob(self.env_steps, self.policy_version, self.current_weights(), self._eval_seed(), self.wall_time())
                 )
-                next_eval = (self.status.env_steps // run.eval_every + 1) * run.eval_every
+                next_eval = (self.env_steps // run.eval_every + 1) * run.eval_every
             self._drain_evaluations()
             if now >= next_log:
-                self._row(self.status.env_steps, self.policy_version, None)
+                self._row(self.env_steps, self.policy_version, None)
                 next_log = now + run.log_every_s
             if now >= next_stats:
                 self._publish_stats()
                 next_stats = now + 1.0
-            if self.status.env_steps >= run.total_env_steps:
+            if self.env_steps >= run.total_env_steps:
                 break
         self.finish()
 
     def _eval_seed(self) -> int:
-        return self.run_cfg.seed * 1_000_003 + 10_000 + self.status.env_steps
+        return self.run_cfg.seed * 1_000_003 + 10_000 + self.env_steps
 
     def _drain_evaluations(self) -> None:
         while not self.evaluator.results.empty():
@@ -284,7 +290,7 @@ class Learner:
         self.evaluator.wait_idle(timeout=120.0)
         self._drain_evaluations()
         res = self.evaluator.evaluate_now(w, self._eval_seed())
-        self._row(self.status.env_steps, self.policy_version, res, final=True)
+        self._row(self.env_steps, self.policy_version, res, final=True)
         self.save_checkpoint()
         self._publish_stats()
         self.session.put(key_control(self.run_id), Control("stop", "budget reached").encode())
@@ -309,7 +315,7 @@ class Learner:
             "actor_loss": float(np.nanmean(losses[:, 1])) if self._finite(losses[:, 1]) else None,
             "q_mean": float(np.nanmean(losses[:, 2])) if self._finite(losses[:, 2]) else None,
             "replay_size": self.status.size,
-            "env_steps_per_s": round((self.status.env_steps - steps0) / dt, 2),
+            "env_steps_per_s": round((self.env_steps - steps0) / dt, 2),
             "updates_per_s": round((self.updates - updates0) / dt, 2),
             "actors_alive": self.actors.count,
             "eval_return": res.mean_return if res else None,
@@ -323,7 +329,7 @@ class Learner:
         self._print_progress(row)
         if res is not None or final:
             self.save_checkpoint(numbered=(self.updates // self.cfg.checkpoint_every) > self._last_numbered)
-        self._rates_from = (now, self.status.env_steps, self.updates)
+        self._rates_from = (now, self.env_steps, self.updates)
 
     @staticmethod
     def _finite(x: np.ndarray) -> bool:
@@ -339,7 +345,7 @@ class Learner:
         values = {
             "updates": self.updates,
             "policy_version": self.policy_version,
-            "env_steps": self.status.env_steps,
+            "env_steps": self.env_steps,
             "total_env_steps": self.run_cfg.total_env_steps,
             "eval_success": self.last_eval_success,
             "critic_loss": self._recent_losses[0],
@@ -357,7 +363,7 @@ class Learner:
             "g_norm": self.g_norm.state_dict(),
             "updates": self.updates,
             "policy_version": self.policy_version,
-            "env_steps": self.status.env_steps,
+            "env_steps": self.env_steps,
             "wall_time_s": self.wall_time(),
             "spec": self.spec.__dict__,
             "env": self.env_cfg.env,
@@ -370,7 +376,7 @@ class Learner:
         os.replace(tmp, ckdir / "latest.pt")
         if numbered:
             self._last_numbered = self.updates // self.cfg.checkpoint_every
-            torch.save(state, ckdir / f"env_steps_{self.status.env_steps:09d}.pt")
+            torch.save(state, ckdir / f"env_steps_{self.env_steps:09d}.pt")
         return ckdir / "latest.pt"
 
     def _load(self, path: Path) -> None:
@@ -383,6 +389,7 @@ class Learner:
         self.updates = int(state["updates"])
         self.policy_version = int(state["policy_version"])
         self.elapsed_offset = float(state.get("wall_time_s", 0.0))
+        self.env_steps_offset = int(state.get("env_steps", 0))
 
     def close(self) -> None:
         self.evaluator.close()

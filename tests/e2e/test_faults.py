@@ -67,3 +67,23 @@ def test_killed_actor_is_reported_and_the_run_finishes(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_resume_continues_a_finished_run(tmp_path):
+    from learner.metrics import read_metrics
+    from tests.e2e.helpers import coop
+
+    run_dir = tmp_path / "run"
+    flags = ["train", "--two-process", "--env", "FetchReach-v4", "--eval-every", "500", "--eval-episodes", "2",
+             "--run-dir", str(run_dir)]
+    coop(*flags, "--total-env-steps", "500", timeout=300)
+    refused = coop(*flags, "--total-env-steps", "1000", timeout=60, check=False)
+    assert refused.returncode == 2 and "--resume" in refused.stderr
+    coop(*flags, "--total-env-steps", "1000", "--resume", timeout=300)
+    finals = [r for r in read_metrics(run_dir / "metrics.csv") if r["final"] == 1.0]
+    assert len(finals) == 2
+    assert finals[1]["updates"] > finals[0]["updates"] and finals[1]["policy_version"] > finals[0]["policy_version"]
+    assert finals[1]["wall_time_s"] > finals[0]["wall_time_s"]
+    # the budget counts the whole run; actors may run ahead of the learner by the rate limiter's tolerance (500
+    # transitions) plus one message before the stop reaches them
+    assert 500 <= finals[0]["env_steps"] <= 500 + 700 and 1000 <= finals[1]["env_steps"] <= 1000 + 700
