@@ -34,6 +34,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--random", action="store_true", help="Uniformly random actions instead of a policy (baseline).")
     p.add_argument("--video", metavar="FILE.mp4", help="Render off-screen and write every episode to this mp4.")
     p.add_argument("--fps", type=float, default=0.0, help="Video frame rate (default: the env's render_fps).")
+    p.add_argument("--frames", metavar="FILE.png",
+                   help="Render off-screen and write a strip of 5 evenly spaced frames of the first episode (gallery).")
     p.add_argument(
         "--out-json",
         nargs="?",
@@ -82,12 +84,23 @@ def _open_video(path: Path, fps: float):
     return imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=16)
 
 
+def write_frame_strip(path: Path, frames: list, n: int = 5) -> None:
+    """Tile `n` evenly spaced frames (first to last) side by side into one PNG."""
+    import imageio.v2 as imageio
+    import numpy as np
+
+    picks = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.imwrite(path, np.concatenate([frames[i] for i in picks], axis=1))
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     if args.episodes < 1:
         raise ValueError(f"episodes: must be >= 1, got {args.episodes}")
-    if args.video:
+    render = bool(args.video or args.frames)
+    if render:
         # MuJoCo picks its GL backend at import time, so this must precede any simulator import.
         os.environ.setdefault("MUJOCO_GL", default_gl_backend())
 
@@ -116,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         options = {}  # the checkpoint's options (robots, horizon, ...) belong to its own environment
     if args.horizon:
         options["horizon"] = args.horizon
-    if args.video:
+    if render:
         options["render_mode"] = "rgb_array"
 
     from common.envs import env_spec, make_env
@@ -149,10 +162,13 @@ def run(args: argparse.Namespace) -> int:
         for i in range(args.episodes):
             # One episode per call keeps at most one episode's frames in memory; the shared rng and seed + i make
             # it the same as a single call over all episodes.
-            res = run_episodes(env, policy, 1, seed=args.seed + i, render=bool(args.video), rng=rng)
+            res = run_episodes(env, policy, 1, seed=args.seed + i, render=render, rng=rng)
+            if i == 0 and args.frames:
+                write_frame_strip(Path(args.frames), res.frames)
+                print(f"[eval] wrote a strip of the first episode's frames to {args.frames}", flush=True)
             successes += res.successes
             returns.append(res.mean_return)
-            for frame in res.frames:
+            for frame in res.frames if video is not None else ():
                 video.append_data(frame)
                 n_frames += 1
             print(

@@ -76,8 +76,12 @@ def test_eval_video_has_one_frame_per_step_plus_reset(run_dir, tmp_path):
             str(video),
             "--fps",
             "10",
+            "--frames",
+            str(tmp_path / "strip.png"),
         )
     )
+    strip = imageio.imread(tmp_path / "strip.png")
+    assert strip.shape == (480, 5 * 480, 3)
     expected = 2 * (10 + 1)
     assert out["frames"] == expected and out["horizon"] == 10 and out["fps"] == 10
     with imageio.get_reader(str(video)) as reader:
