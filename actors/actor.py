@@ -39,7 +39,8 @@ from common.policy import NumpyPolicy, explore
 class WeightsSlot:
     """Holds the newest decoded `Weights`; written by the Zenoh callback thread, read by the stepping loop."""
 
-    def __init__(self) -> None:
+    def __init__(self, in_dim: int | None = None, out_dim: int | None = None) -> None:
+        self.in_dim, self.out_dim = in_dim, out_dim  # when given, weights of another shape are rejected
         self._latest: Weights | None = None
         self.rejected = 0
         self.received = 0
@@ -49,6 +50,11 @@ class WeightsSlot:
             w = Weights.decode(sample.payload.to_bytes())
         except MessageError:
             self.rejected += 1
+            return
+        if (self.in_dim is not None and w.layers[0][0].shape[1] != self.in_dim) or (
+            self.out_dim is not None and w.layers[-1][0].shape[0] != self.out_dim
+        ):
+            self.rejected += 1  # a policy for another environment: acting with it would fail
             return
         latest = self._latest
         if latest is None or w.policy_version > latest.policy_version:
@@ -71,7 +77,7 @@ class ActorProcess:
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
         self.spec = env_spec(self.envs[0])
         self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])
-        self.weights = WeightsSlot()
+        self.weights = WeightsSlot(self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim)
         self.policy: NumpyPolicy | None = None
         self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
         self._flow_open.set()
