@@ -38,6 +38,7 @@ from benchmarks._common import (
 )
 
 NAME = "actor_overhead"
+ROBOSUITE_LIFT = "robosuite:Lift"
 DESCRIPTION = "env steps/s of a real actor streaming to a replay server over Zenoh vs raw env stepping (random actions)"
 WEIGHTS_HZ = 5.0
 
@@ -152,7 +153,7 @@ def run(quick: bool = False) -> dict:
     from common.transport import open_session
 
     say(NAME, load_note())
-    envs = [FETCH_REACH] if quick else [FETCH_REACH, FETCH_PUSH]
+    envs = [FETCH_REACH] if quick else [FETCH_REACH, FETCH_PUSH, ROBOSUITE_LIFT]
     rounds, seconds = (2, 4.0) if quick else (3, 6.0)
     results = {}
     endpoint = loopback_endpoint()
@@ -174,6 +175,10 @@ def run(quick: bool = False) -> dict:
         "target_ratio": 0.90,
         "load": load_note(),
     }
+    if ROBOSUITE_LIFT in results:
+        lift = results[ROBOSUITE_LIFT]
+        out.update(lift_value=lift["value"], lift_baseline=lift["baseline"], lift_ratio=lift["ratio"],
+                   lift_wall_ratio=lift["wall_ratio"], lift_target_ratio=0.95)
     if FETCH_PUSH in results:
         push = results[FETCH_PUSH]
         out.update(
