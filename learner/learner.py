@@ -285,15 +285,24 @@ class Learner:
             self._row(job.env_steps, job.policy_version, res, wall_time_s=job.wall_time_s)
 
     def finish(self) -> None:
-        """Final evaluation (synchronous), final row, checkpoint, then tell every component to stop."""
-        w = self.publish_weights()
-        self.evaluator.wait_idle(timeout=120.0)
-        self._drain_evaluations()
-        res = self.evaluator.evaluate_now(w, self._eval_seed())
-        self._row(self.env_steps, self.policy_version, res, final=True)
-        self.save_checkpoint()
+        """Final evaluation (synchronous), final row, checkpoint, then tell every component to stop.
+
+        When stopped by a signal (Ctrl-C) the checkpoint comes first and the final row carries no evaluation, so
+        the process exits within the launcher's grace period whatever the environment's speed."""
+        interrupted = self.stop.is_set()
+        if interrupted:
+            self.save_checkpoint()
+            self._row(self.env_steps, self.policy_version, None, final=True)
+        else:
+            w = self.publish_weights()
+            self.evaluator.wait_idle(timeout=120.0)
+            self._drain_evaluations()
+            res = self.evaluator.evaluate_now(w, self._eval_seed())
+            self._row(self.env_steps, self.policy_version, res, final=True)
+            self.save_checkpoint()
         self._publish_stats()
-        self.session.put(key_control(self.run_id), Control("stop", "budget reached").encode())
+        reason = "interrupted" if interrupted else "budget reached"
+        self.session.put(key_control(self.run_id), Control("stop", reason).encode())
 
     def _row(self, env_steps: int, version: int, res: EvalResult | None, final: bool = False,
              wall_time_s: float | None = None) -> None:

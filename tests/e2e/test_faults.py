@@ -38,6 +38,9 @@ def test_interrupt_stops_every_process_and_keeps_a_checkpoint(tmp_path, sig):
         assert "interrupted" in out
         wait_until(lambda: processes_mentioning(str(run_dir)) == [], timeout=10, what="no process left behind")
         assert (run_dir / "checkpoints" / "latest.pt").exists()
+        from tests.e2e.helpers import final_row
+
+        assert final_row(run_dir)["eval_success"] is None  # interrupted: checkpoint and row, no slow final evaluation
     finally:
         if proc.poll() is None:
             proc.kill()
