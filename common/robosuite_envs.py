@@ -42,6 +42,7 @@ LIFT_GOAL_AIR_PROB = 0.5
 TWOARM_LIFT_HEIGHT = (0.15, 0.25)
 TWOARM_POT_YAW_RANGE = np.pi / 6
 TWOARM_WRIST_OFFSET = np.pi / 2
+LIFT_START_HEIGHT = 0.08
 RENDER_DEFAULTS = {"render_camera": "frontview", "render_width": 256, "render_height": 256}
 
 
@@ -59,6 +60,10 @@ class TaskConfig:
     # position-only controller the gripper cannot turn, and robosuite's own start only grasps near the range's ends.
     pot_yaw_range: float = TWOARM_POT_YAW_RANGE
     wrist_offset: float = TWOARM_WRIST_OFFSET
+    # Lift: the hand starts over the table centre (where the cube is placed, +-3 cm), its grip site this high above
+    # the table top (the cube's top is 0.04 m up), like Fetch's start pose over its object. None keeps robosuite's
+    # start (0.18 m above and 0.11 m behind the cube), from which exploration noise never touches the cube.
+    lift_start_height: float | None = LIFT_START_HEIGHT
 
 
 def controller_configs(controller: str, robots: list[str], action_frame: str = "world") -> list[dict]:
@@ -118,6 +123,36 @@ def _adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
         ends = [len(qpos) - 1] if len(robot.arms) == 1 else [robot._joint_split_idx - 1, len(qpos) - 1]
         qpos[ends] += config.wrist_offset
         robot.init_qpos = qpos
+
+
+def _adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> None:
+    """Move the arm's start pose (robot.init_qpos) so that the grip site starts `height` above the table centre.
+
+    Drives the hand there once with the env's own position controller (gripper open, no initialisation noise) and keeps
+    the joint angles it ends at; every later reset starts from them, with robosuite's usual joint noise. Deterministic.
+    """
+    rs = env.robosuite_env
+    robot, ref = env._arms[0][0], env._arm_refs[0]
+    noise = robot.initialization_noise
+    robot.initialization_noise = {**noise, "magnitude": 0.0}
+    try:
+        rs.reset()
+        target = np.array(rs.table_offset, dtype=np.float64) + np.array([0.0, 0.0, height])
+        action = np.zeros(env.action_space.shape[0])
+        sl = env.action_slices[0]
+        for _ in range(max_steps):
+            err = target - env._d.site_xpos[ref["site"]]
+            if np.linalg.norm(err) < 0.002:
+                break
+            action[sl.start : sl.start + 3] = np.clip(err / 0.05, -1.0, 1.0)
+            action[sl.stop - 1] = -1.0  # open
+            rs.step(action[env._rs_order])
+        qpos = np.array(robot.init_qpos, dtype=np.float64)
+        qpos[:] = env._d.qpos[ref["qpos"]]
+        robot.init_qpos = qpos
+    finally:
+        robot.initialization_noise = noise
+    env._needs_reset = True
 
 
 def _task_class(task: str) -> type:
@@ -472,6 +507,8 @@ def make_robosuite_env(
         seed=seed,
         **render,
     )
+    if task == "Lift" and config.lift_start_height is not None:
+        _adjust_lift_start(env, float(config.lift_start_height))
     env.spec = GymEnvSpec(
         id=f"robosuite:{task}",
         entry_point="common.robosuite_envs:make_robosuite_env",

@@ -171,6 +171,24 @@ def test_lift_scripted_pick_reaches_air_goal(lift):
     assert rewards[0] == -1.0 and rewards[-1] == 0.0 and steps[-1][3]["robosuite_success"]
 
 
+def test_lift_starts_the_hand_over_the_cube(lift):
+    """Default start: grip site about 0.08 m above the table centre (robosuite's joint noise moves it a little);
+    lift_start_height=None keeps robosuite's start, far above and behind the cube."""
+    table = np.asarray(lift.robosuite_env.table_offset, dtype=np.float64)
+    for seed in range(3):
+        obs, _ = lift.reset(seed=seed)
+        eef = _part(lift, obs, "arm0/eef_pos")
+        assert np.linalg.norm(eef[:2] - table[:2]) < 0.04
+        assert abs(eef[2] - (table[2] + 0.08)) < 0.03
+        assert np.linalg.norm(_part(lift, obs, "arm0/eef_to_cube")) < 0.12
+    stock = make_robosuite_env("Lift", seed=0, lift_start_height=None)
+    try:
+        obs, _ = stock.reset(seed=0)
+        assert np.linalg.norm(_part(stock, obs, "arm0/eef_to_cube")) > 0.15
+    finally:
+        stock.close()
+
+
 def test_two_arm_scripted_level_lift_reaches_goal(two):
     steps = _episode(two, 0, _PickAndPlace(two, [0, 1], ["handle0/pos", "handle1/pos"]))
     ag0, g = steps[0][0], steps[0][1]
