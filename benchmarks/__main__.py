@@ -9,17 +9,14 @@ import argparse
 import importlib
 import json
 import math
-import os
 import sys
 from typing import Any
 
-# One BLAS/OpenMP thread per process, as `coop train` gives its children (launcher._child_env), set before numpy
-# loads: the processes are the parallelism, and a multi-threaded OpenBLAS spins a second core on every small matmul
-# of the actor's policy (actor_overhead FetchReach: 0.83 -> 0.89 per CPU-second).
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from common.threads import one_blas_thread
 
-from benchmarks import discover, is_benchmark  # noqa: E402  (after the thread settings above)
+one_blas_thread()  # before anything imports numpy, as every coop command does (common/threads.py)
+
+from benchmarks import discover, is_benchmark  # noqa: E402
 
 
 def _clean(v: Any) -> Any:

@@ -9,11 +9,9 @@ import threading
 import traceback
 from pathlib import Path
 
-# One BLAS/OpenMP thread per process, as `coop train` gives its children (launcher._child_env), set before numpy
-# loads: the processes are the parallelism, and a multi-threaded OpenBLAS spins a second core on every small matmul
-# of the actor's policy (actor_overhead FetchReach: 0.83 -> 0.89 per CPU-second).
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from common.threads import one_blas_thread
+
+one_blas_thread()  # before anything imports numpy (common/threads.py says why)
 
 from common.config import ConfigError, add_config_args, load_toml, resolve  # noqa: E402
 from common.transport import install_stop_handlers  # noqa: E402

@@ -24,16 +24,14 @@ from pathlib import Path
 
 from common.components import write_run_config
 from common.progress import OutputFollower, ProgressView, make_view
+from common.threads import one_blas_thread
 from common.transport import free_tcp_port
 
 GRACE_S = 15.0
 
 
 def _child_env() -> dict:
-    env = dict(os.environ)
-    # One BLAS/OpenMP thread per process: the processes themselves are the parallelism.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")
+    env = one_blas_thread(dict(os.environ))
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
 

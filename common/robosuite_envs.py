@@ -147,12 +147,9 @@ def _adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80
             action[sl.start : sl.start + 3] = np.clip(err / 0.05, -1.0, 1.0)
             action[sl.stop - 1] = -1.0  # open
             rs.step(action[env._rs_order])
-        qpos = np.array(robot.init_qpos, dtype=np.float64)
-        qpos[:] = env._d.qpos[ref["qpos"]]
-        robot.init_qpos = qpos
+        robot.init_qpos = np.array(env._d.qpos[ref["qpos"]], dtype=np.float64)
     finally:
         robot.initialization_noise = noise
-    env._needs_reset = True
 
 
 def _task_class(task: str) -> type:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from common.envs import env_spec, make_env, reward_fn
-from common.robosuite_envs import DEFAULT_HORIZON, DISTANCE_THRESHOLD, make_robosuite_env
+from common.robosuite_envs import DEFAULT_HORIZON, DISTANCE_THRESHOLD, LIFT_START_HEIGHT, make_robosuite_env
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -179,7 +179,7 @@ def test_lift_starts_the_hand_over_the_cube(lift):
         obs, _ = lift.reset(seed=seed)
         eef = _part(lift, obs, "arm0/eef_pos")
         assert np.linalg.norm(eef[:2] - table[:2]) < 0.04
-        assert abs(eef[2] - (table[2] + 0.08)) < 0.03
+        assert abs(eef[2] - (table[2] + LIFT_START_HEIGHT)) < 0.03
         assert np.linalg.norm(_part(lift, obs, "arm0/eef_to_cube")) < 0.12
     stock = make_robosuite_env("Lift", seed=0, lift_start_height=None)
     try:
