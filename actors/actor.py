@@ -74,6 +74,8 @@ class ActorProcess:
         self.stop = stop
         self.ident = str(self.cfg.actor_id)
         opts = self.env_cfg.env_options()
+        if self.cfg.grasp_start_prob > 0.0:  # training episodes only (checked against the env by config.resolve)
+            opts["grasp_start_prob"] = self.cfg.grasp_start_prob
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
         self.spec = env_spec(self.envs[0])
         self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])

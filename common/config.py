@@ -106,9 +106,16 @@ class ActorConfig:
     noise_eps: float = _f(0.2, "Gaussian exploration noise, as a fraction of the action bound.")
     random_eps: float = _f(0.3, "Probability of a uniformly random action instead of the policy's.")
     stats_every_s: float = _f(1.0, "Seconds between actor stats messages.")
+    grasp_start_prob: float = _f(
+        0.0,
+        "robosuite:Lift: probability that a training episode starts with the cube grasped (the HER paper's trick for "
+        "pick-and-place); evaluation episodes never do.",
+    )
 
     def validate(self) -> None:
         _positive(self, "envs_per_actor")
+        if not 0.0 <= self.grasp_start_prob <= 1.0:
+            raise ConfigError(f"grasp_start_prob: must be in [0, 1], got {self.grasp_start_prob}")
         if not 0.0 <= self.random_eps <= 1.0:
             raise ConfigError(f"random_eps: must be in [0, 1], got {self.random_eps}")
         if self.noise_eps < 0:
@@ -267,7 +274,15 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
         cfg = cls(**values)
         cfg.validate()
         out[sec] = cfg
+    _validate_across(out)
     return out
+
+
+def _validate_across(cfgs: dict[str, Any]) -> None:
+    """Checks that need two sections."""
+    actor, env = cfgs.get("actor"), cfgs.get("env")
+    if actor is not None and env is not None and actor.grasp_start_prob > 0.0 and env.env != "robosuite:Lift":
+        raise ConfigError(f"grasp_start_prob: only robosuite:Lift starts episodes grasped, not {env.env}")
 
 
 def _coerce(name: str, value: Any, kind: type) -> Any:

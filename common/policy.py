@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from common.messages import Weights
-from common.normalizer import normalize
+
+try:  # the clip ufunc itself, without np.clip's Python-level dispatch
+    from numpy._core.umath import clip as _clip  # numpy >= 2
+except ImportError:
+    from numpy.core.umath import clip as _clip
 
 
 class NumpyPolicy:
@@ -16,31 +20,50 @@ class NumpyPolicy:
         # Pre-transpose once so the forward pass is x @ W.T without a per-call transpose copy.
         self._layers = [(np.ascontiguousarray(w.T), b) for w, b in weights.layers]
         self._w = weights
+        # Normalisation of the concatenated (obs, goal) input in one pass: the same float32 arithmetic as
+        # `normalize` applied to each part (clip raw, subtract the mean, divide by the std, clip).
+        self._obs_dim = weights.obs_mean.shape[0]
+        self._mean = np.concatenate([weights.obs_mean, weights.goal_mean]).astype(np.float32)
+        self._std = np.concatenate([weights.obs_std, weights.goal_std]).astype(np.float32)
+        self._clip_obs = np.float32(weights.clip_obs)
+        self._clip_range = np.float32(weights.clip_range)
+        self._max_action = np.float32(weights.max_action)
 
     @property
     def weights(self) -> Weights:
         return self._w
 
     def __call__(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        w = self._w
-        o = normalize(np.clip(obs, -w.clip_obs, w.clip_obs), w.obs_mean, w.obs_std, w.clip_range)
-        g = normalize(np.clip(goal, -w.clip_obs, w.clip_obs), w.goal_mean, w.goal_std, w.clip_range)
-        x = np.concatenate([o, g], axis=-1)
-        last = len(self._layers) - 1
-        for i, (wt, b) in enumerate(self._layers):
-            x = x @ wt + b
-            x = np.maximum(x, 0.0) if i < last else np.tanh(x)
-        return (w.max_action * x).astype(np.float32)
+        # In-place ufuncs on fresh arrays: this runs once per lockstep in every actor, where the per-call overhead of
+        # np.clip's Python wrapper and of temporaries is a measurable share of an env step (docs/performance.md).
+        x = np.concatenate([obs, goal], axis=-1, dtype=np.float32)
+        _clip(x, -self._clip_obs, self._clip_obs, out=x)
+        np.subtract(x, self._mean, out=x)
+        np.divide(x, self._std, out=x)
+        _clip(x, -self._clip_range, self._clip_range, out=x)
+        *hidden, (w_out, b_out) = self._layers
+        for wt, b in hidden:
+            x = x @ wt
+            x += b
+            np.maximum(x, 0.0, out=x)
+        x = x @ w_out
+        x += b_out
+        np.tanh(x, out=x)
+        x *= self._max_action
+        return x
 
 
 def explore(
     actions: np.ndarray, rng: np.random.Generator, noise_eps: float, random_eps: float, max_action: float = 1.0
 ) -> np.ndarray:
     """Baselines' HER exploration: Gaussian noise (noise_eps x max_action), clip, then with probability random_eps a
-    uniformly random action instead."""
-    u = actions + noise_eps * max_action * rng.standard_normal(actions.shape).astype(np.float32)
-    u = np.clip(u, -max_action, max_action)
-    random_u = rng.uniform(-max_action, max_action, size=actions.shape).astype(np.float32)
-    pick_random = rng.random(actions.shape[0]) < random_eps
-    u[pick_random] = random_u[pick_random]
-    return u.astype(np.float32)
+    uniformly random action instead (per row). Returns a new float32 array."""
+    n, d = actions.shape
+    u = rng.standard_normal((n, d), dtype=np.float32)
+    u *= np.float32(noise_eps * max_action)
+    u += actions
+    _clip(u, -max_action, max_action, out=u)
+    pick_random = rng.random(n) < random_eps
+    if pick_random.any():
+        u[pick_random] = rng.uniform(-max_action, max_action, size=(int(pick_random.sum()), d))
+    return u

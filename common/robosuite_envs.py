@@ -64,6 +64,10 @@ class TaskConfig:
     # the table top (the cube's top is 0.04 m up), like Fetch's start pose over its object. None keeps robosuite's
     # start (0.18 m above and 0.11 m behind the cube), from which exploration noise never touches the cube.
     lift_start_height: float | None = LIFT_START_HEIGHT
+    # Lift: probability that a reset ends with the cube grasped (a scripted approach-and-close of about 17 control
+    # steps, run before the episode's first step): the HER paper's "start half of the training episodes with the box
+    # already grasped" for pick-and-place. For training envs only; evaluation keeps 0.
+    grasp_start_prob: float = 0.0
 
 
 def controller_configs(controller: str, robots: list[str], action_frame: str = "world") -> list[dict]:
@@ -150,6 +154,28 @@ def _adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80
         robot.init_qpos = np.array(env._d.qpos[ref["qpos"]], dtype=np.float64)
     finally:
         robot.initialization_noise = noise
+
+
+def _scripted_grasp(env: RobosuiteGoalEnv, max_steps: int = 40, close_steps: int = 6) -> bool:
+    """Drive arm 0's grip site onto the cube (gripper open), then close the gripper for `close_steps` control steps.
+    Returns whether it reached the cube and closed on it within `max_steps`."""
+    rs, ref, sl = env.robosuite_env, env._arm_refs[0], env.action_slices[0]
+    action = np.zeros(env.action_space.shape[0])
+    closing = 0
+    for _ in range(max_steps):
+        err = env._d.xpos[env._body_id] - env._d.site_xpos[ref["site"]]
+        if closing == 0 and np.linalg.norm(err) > 0.008:
+            action[sl.start : sl.start + 3] = np.clip(err / 0.04, -1.0, 1.0)
+            action[sl.stop - 1] = -1.0  # open
+        else:
+            closing += 1
+            action[sl.start : sl.stop - 1] = 0.0
+            action[sl.stop - 1] = 1.0  # close
+            if closing > close_steps:
+                break
+        rs.step(action[env._rs_order])
+    rs.sim.forward()
+    return closing > close_steps
 
 
 def _task_class(task: str) -> type:
@@ -393,6 +419,9 @@ class RobosuiteGoalEnv(gym.Env):
         if seed is not None:  # reseed robosuite's generator in place (its samplers and robots hold references)
             env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
         env.reset()
+        p = self.config.grasp_start_prob
+        if p > 0.0 and self.np_random.uniform() < p:
+            _scripted_grasp(self)
         self._t = 0
         self._needs_reset = False
         self._goal = self._sample_goal(self._achieved_goal())
@@ -492,6 +521,10 @@ def make_robosuite_env(
     )
     kwargs.update(extra)
     rs_env = _task_class(task)(**kwargs)
+    if not 0.0 <= config.grasp_start_prob <= 1.0:
+        raise ValueError(f"grasp_start_prob: must be in [0, 1], got {config.grasp_start_prob}")
+    if task != "Lift" and config.grasp_start_prob > 0.0:
+        raise ValueError(f"grasp_start_prob: only robosuite:Lift starts episodes grasped, not {task}")
     if task == "TwoArmLift":
         _adjust_two_arm_start(rs_env, config)
     env = RobosuiteGoalEnv(

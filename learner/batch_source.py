@@ -59,7 +59,8 @@ class ZenohBatchSource:
         self._ready: queue.Queue = queue.Queue(maxsize=max(2, prefetch * batches_per_reply))
         self._stop = threading.Event()
         self.bad_replies = 0
-        self.waits = 0
+        self.waits = 0  # 'wait' replies: the rate limiter held sampling back
+        self.empty_waits = 0  # next_batch calls that found no batch ready (the learner waited for data)
         self._threads = [threading.Thread(target=self._fetch, name=f"prefetch-{i}", daemon=True) for i in range(prefetch)]
         for t in self._threads:
             t.start()
@@ -95,6 +96,10 @@ class ZenohBatchSource:
                 self._stop.wait(0.05)
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
+        try:
+            return self._ready.get_nowait()
+        except queue.Empty:
+            self.empty_waits += 1
         try:
             return self._ready.get(timeout=timeout)
         except queue.Empty:

@@ -11,11 +11,12 @@ from tests.e2e.helpers import coop, final_row, processes_mentioning
 def test_train_robosuite_lift_small_budget(tmp_path):
     run_dir = tmp_path / "lift"
     coop("train", "--env", "robosuite:Lift", "--actors", "1", "--envs-per-actor", "2", "--total-env-steps", "400",
-         "--eval-every", "200", "--eval-episodes", "2", "--run-dir", str(run_dir), timeout=400)
+         "--eval-every", "200", "--eval-episodes", "2", "--grasp-start-prob", "0.5", "--run-dir", str(run_dir),
+         timeout=400)
     last = final_row(run_dir)
     assert last["env_steps"] >= 400 and last["updates"] > 0 and last["eval_success"] is not None
     cfg = tomllib.loads((run_dir / "config.toml").read_text())
-    assert cfg["env"]["env"] == "robosuite:Lift"
+    assert cfg["env"]["env"] == "robosuite:Lift" and cfg["actor"]["grasp_start_prob"] == 0.5
     rows = read_metrics(run_dir / "metrics.csv")
     assert all(r["replay_rejected"] == 0 for r in rows)
     assert (run_dir / "checkpoints" / "latest.pt").exists()

@@ -189,6 +189,30 @@ def test_lift_starts_the_hand_over_the_cube(lift):
         stock.close()
 
 
+def test_lift_grasp_start_holds_the_cube():
+    """grasp_start_prob=1: every episode starts with the cube between the closed fingers, so raising the hand raises
+    the cube; resets stay reproducible under a seed. Out-of-range or other-task use is rejected by name."""
+    env = make_robosuite_env("Lift", seed=0, grasp_start_prob=1.0)
+    try:
+        up = np.zeros(env.action_space.shape[0], np.float32)
+        up[2], up[-1] = 1.0, 1.0  # +z, keep closing
+        for seed in range(3):
+            obs, _ = env.reset(seed=seed)
+            again, _ = env.reset(seed=seed)
+            np.testing.assert_array_equal(obs["observation"], again["observation"])
+            assert np.linalg.norm(_part(env, obs, "arm0/eef_to_cube")) < 0.02
+            z0 = float(obs["achieved_goal"][2])
+            for _ in range(10):
+                obs, *_ = env.step(up)
+            assert float(obs["achieved_goal"][2]) - z0 > 0.05
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="grasp_start_prob"):
+        make_robosuite_env("Lift", grasp_start_prob=1.5)
+    with pytest.raises(ValueError, match="grasp_start_prob"):
+        make_robosuite_env("TwoArmLift", grasp_start_prob=0.5)
+
+
 def test_two_arm_scripted_level_lift_reaches_goal(two):
     steps = _episode(two, 0, _PickAndPlace(two, [0, 1], ["handle0/pos", "handle1/pos"]))
     ag0, g = steps[0][0], steps[0][1]

@@ -36,6 +36,15 @@ def test_errors_name_the_field():
         resolve(["learner"], _parse(["--gamma", "1.5"]))
     with pytest.raises(ConfigError, match="mode"):
         resolve(["zenoh"], _parse(["--mode", "satellite"]))
+    with pytest.raises(ConfigError, match="grasp_start_prob"):
+        resolve(["actor"], None, {"grasp_start_prob": 1.5})
+
+
+def test_grasp_start_needs_robosuite_lift():
+    with pytest.raises(ConfigError, match="grasp_start_prob.*FetchPush"):
+        resolve(["env", "actor"], None, {"env": "FetchPush-v4", "grasp_start_prob": 0.5})
+    c = resolve(["env", "actor"], None, {"env": "robosuite:Lift", "grasp_start_prob": 0.5})
+    assert c["actor"].grasp_start_prob == 0.5
 
 
 def test_resolved_config_round_trips_through_toml(tmp_path):
