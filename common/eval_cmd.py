@@ -7,7 +7,9 @@
 
 Episodes are the same as the learner's evaluation: no exploration noise, success read from ``info["is_success"]`` at
 each episode's last step, episode i reset with seed ``--seed + i``. The last line printed is one JSON object with
-``success_rate``, ``episodes``, ``successes``, ``mean_return`` and the 95% Wilson interval ``ci_low``, ``ci_high``.
+``success_rate``, ``episodes``, ``successes``, ``mean_return`` and the 95% Wilson interval ``ci_low``, ``ci_high``,
+plus ``<flag>_rate`` for each other boolean in the last step's info (robosuite: ``robosuite_success_rate``, the share
+of episodes that pass robosuite's own success check, e.g. the cube lifted for Lift).
 """
 
 from __future__ import annotations
@@ -157,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         if args.video:
             video = _open_video(Path(args.video), fps)
         rng = np.random.default_rng(args.seed)
-        successes, returns, n_frames = 0, [], 0
+        successes, returns, n_frames, flags = 0, [], 0, {}
         t0 = time.monotonic()
         for i in range(args.episodes):
             # One episode per call keeps at most one episode's frames in memory; the shared rng and seed + i make
@@ -168,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"[eval] wrote a strip of the first episode's frames to {args.frames}", flush=True)
             successes += res.successes
             returns.append(res.mean_return)
+            for key, n in res.flag_counts.items():
+                flags[key] = flags.get(key, 0) + n
             for frame in res.frames if video is not None else ():
                 video.append_data(frame)
                 n_frames += 1
@@ -190,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
         "std_return": float(np.std(returns)),
         "ci_low": lo,
         "ci_high": hi,
+        # rate of each other boolean flag in the last step's info, e.g. robosuite's own success check
+        **{f"{key}_rate": n / args.episodes for key, n in sorted(flags.items())},
         "env": env_id,
         "policy": "random" if policy is None else "checkpoint",
         **meta,

@@ -17,6 +17,8 @@ class EvalResult:
     successes: int
     mean_return: float
     frames: list = field(default_factory=list)
+    # Episodes whose last-step info had each other boolean flag true (e.g. robosuite's own `robosuite_success`).
+    flag_counts: dict = field(default_factory=dict)
 
     @property
     def success_rate(self) -> float:
@@ -40,7 +42,7 @@ def run_episodes(
     """Run `episodes` episodes; `policy=None` acts uniformly at random. Success is ``info["is_success"]`` at the
     episode's last step."""
     rng = rng or np.random.default_rng(seed)
-    successes, returns, frames = 0, [], []
+    successes, returns, frames, flags = 0, [], [], {}
     for i in range(episodes):
         ob, _ = env.reset(seed=seed + i)
         total, info, done = 0.0, {}, False
@@ -57,5 +59,8 @@ def run_episodes(
             if render:
                 frames.append(env.render())
         successes += int(bool(info.get("is_success", 0.0)))
+        for key, value in info.items():
+            if key != "is_success" and isinstance(value, (bool, np.bool_)):
+                flags[key] = flags.get(key, 0) + int(value)
         returns.append(total)
-    return EvalResult(episodes, successes, float(np.mean(returns)) if returns else float("nan"), frames)
+    return EvalResult(episodes, successes, float(np.mean(returns)) if returns else float("nan"), frames, flags)

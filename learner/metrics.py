@@ -26,12 +26,14 @@ METRICS_COLUMNS = [
     "q_mean",
     "replay_rejected",
     "final",
+    "eval_robosuite_success",  # robosuite tasks: share of evaluation episodes passing robosuite's own success check
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag
 TB_TAGS = {
     "eval_success": "eval/success",
     "eval_return": "eval/return",
+    "eval_robosuite_success": "eval/robosuite_success",
     "train_success": "charts/train_success",
     "critic_loss": "losses/critic",
     "actor_loss": "losses/actor",
@@ -50,8 +52,12 @@ class MetricsWriter:
     def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
         self.path = Path(run_dir) / "metrics.csv"
         new = not self.path.exists() or self.path.stat().st_size == 0
+        columns = METRICS_COLUMNS
+        if not new:  # appending (a resumed run): keep the file's own header, whatever version wrote it
+            with open(self.path, newline="") as fh:
+                columns = next(csv.reader(fh), None) or METRICS_COLUMNS
         self._fh = open(self.path, "a", newline="")
-        self._csv = csv.DictWriter(self._fh, fieldnames=METRICS_COLUMNS, extrasaction="ignore")
+        self._csv = csv.DictWriter(self._fh, fieldnames=columns, extrasaction="ignore")
         if new:
             self._csv.writeheader()
             self._fh.flush()

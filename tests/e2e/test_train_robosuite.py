@@ -19,10 +19,13 @@ def test_train_robosuite_lift_small_budget(tmp_path):
     assert cfg["env"]["env"] == "robosuite:Lift" and cfg["actor"]["grasp_start_prob"] == 0.5
     rows = read_metrics(run_dir / "metrics.csv")
     assert all(r["replay_rejected"] == 0 for r in rows)
+    evals = [r for r in rows if r["eval_success"] is not None]
+    assert evals and all(0.0 <= r["eval_robosuite_success"] <= 1.0 for r in evals)  # robosuite's own check beside it
     assert (run_dir / "checkpoints" / "latest.pt").exists()
     assert processes_mentioning(str(run_dir)) == []
     # the checkpoint evaluates with `coop eval`
     import json
 
     out = coop("eval", "--run-dir", str(run_dir), "--episodes", "1", timeout=200).stdout.strip().splitlines()[-1]
-    assert json.loads(out)["episodes"] == 1
+    result = json.loads(out)
+    assert result["episodes"] == 1 and result["robosuite_success_rate"] in (0.0, 1.0)  # robosuite's own check, too
