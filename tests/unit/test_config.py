@@ -69,3 +69,16 @@ def test_every_subcommand_has_help():
         with pytest.raises(SystemExit) as e:
             parser.parse_args([cmd, "--help"])
         assert e.value.code == 0
+
+
+def test_deploy_configs_resolve():
+    """Every example config in deploy/ is valid for `coop train` (unknown keys or bad values would name the field)."""
+    from pathlib import Path
+
+    from common.cli import COMPONENT_SECTIONS
+    from common.config import load_toml
+
+    paths = sorted((Path(__file__).resolve().parents[2] / "deploy").glob("*.toml"))
+    assert paths
+    for path in paths:
+        resolve(COMPONENT_SECTIONS["train"], None, load_toml(path))
