@@ -154,7 +154,7 @@ def run(quick: bool = False) -> dict:
 
     say(NAME, load_note())
     envs = [FETCH_REACH] if quick else [FETCH_REACH, FETCH_PUSH, ROBOSUITE_LIFT]
-    rounds, seconds = (2, 4.0) if quick else (3, 6.0)
+    rounds, seconds = (2, 4.0) if quick else (5, 6.0)  # rounds vary by +-5% on a shared VM: medians of 5
     results = {}
     endpoint = loopback_endpoint()
     with open_session(listen_cfg(endpoint)) as session:
