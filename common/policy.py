@@ -22,7 +22,6 @@ class NumpyPolicy:
         self._w = weights
         # Normalisation of the concatenated (obs, goal) input in one pass: the same float32 arithmetic as
         # `normalize` applied to each part (clip raw, subtract the mean, divide by the std, clip).
-        self._obs_dim = weights.obs_mean.shape[0]
         self._mean = np.concatenate([weights.obs_mean, weights.goal_mean]).astype(np.float32)
         self._std = np.concatenate([weights.obs_std, weights.goal_std]).astype(np.float32)
         self._clip_obs = np.float32(weights.clip_obs)
