@@ -184,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
             video.close()
         env.close()
 
-    total = EvalResult(args.episodes, successes, float(np.mean(returns)))
+    total = EvalResult(args.episodes, successes, float(np.mean(returns)), flag_counts=flags)
     lo, hi = total.wilson_interval()
     out = {
         "success_rate": total.success_rate,
@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         "ci_low": lo,
         "ci_high": hi,
         # rate of each other boolean flag in the last step's info, e.g. robosuite's own success check
-        **{f"{key}_rate": n / args.episodes for key, n in sorted(flags.items())},
+        **{f"{key}_rate": total.flag_rate(key) for key in sorted(flags)},
         "env": env_id,
         "policy": "random" if policy is None else "checkpoint",
         **meta,

@@ -24,6 +24,10 @@ class EvalResult:
     def success_rate(self) -> float:
         return self.successes / self.episodes if self.episodes else float("nan")
 
+    def flag_rate(self, key: str) -> float | None:
+        """Share of episodes whose last-step info had boolean `key` true; None if no episode reported it."""
+        return self.flag_counts[key] / self.episodes if self.episodes and key in self.flag_counts else None
+
     def wilson_interval(self, z: float = 1.96) -> tuple[float, float]:
         """95% Wilson score interval of the success rate."""
         n = self.episodes

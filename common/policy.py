@@ -18,7 +18,7 @@ class NumpyPolicy:
     def __init__(self, weights: Weights) -> None:
         self.version = weights.policy_version
         # Pre-transpose once so the forward pass is x @ W.T without a per-call transpose copy.
-        self._layers = [(np.ascontiguousarray(w.T), b) for w, b in weights.layers]
+        *self._hidden, self._out = [(np.ascontiguousarray(w.T), b) for w, b in weights.layers]
         self._w = weights
         # Normalisation of the concatenated (obs, goal) input in one pass: the same float32 arithmetic as
         # `normalize` applied to each part (clip raw, subtract the mean, divide by the std, clip).
@@ -40,11 +40,11 @@ class NumpyPolicy:
         np.subtract(x, self._mean, out=x)
         np.divide(x, self._std, out=x)
         _clip(x, -self._clip_range, self._clip_range, out=x)
-        *hidden, (w_out, b_out) = self._layers
-        for wt, b in hidden:
+        for wt, b in self._hidden:
             x = x @ wt
             x += b
             np.maximum(x, 0.0, out=x)
+        w_out, b_out = self._out
         x = x @ w_out
         x += b_out
         np.tanh(x, out=x)

@@ -129,6 +129,21 @@ def _adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
         robot.init_qpos = qpos
 
 
+def _drive_grip_site(env: RobosuiteGoalEnv, target, tol: float, gain: float, max_steps: int) -> tuple[int, bool]:
+    """Step arm 0's position controller (gripper open) towards `target()` (re-read every step) until its grip site is
+    within `tol`; a step moves by clip((target - site) / gain, -1, 1). Returns (control steps taken, reached)."""
+    rs, site, sl = env.robosuite_env, env._arm_refs[0]["site"], env.action_slices[0]
+    action = np.zeros(env.action_space.shape[0])
+    action[sl.stop - 1] = -1.0  # open
+    for steps in range(max_steps):
+        err = target() - env._d.site_xpos[site]
+        if np.linalg.norm(err) <= tol:
+            return steps, True
+        action[sl.start : sl.start + 3] = np.clip(err / gain, -1.0, 1.0)
+        rs.step(action[env._rs_order])
+    return max_steps, False
+
+
 def _adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> None:
     """Move the arm's start pose (robot.init_qpos) so that the grip site starts `height` above the table centre.
 
@@ -142,40 +157,25 @@ def _adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80
     try:
         rs.reset()
         target = np.array(rs.table_offset, dtype=np.float64) + np.array([0.0, 0.0, height])
-        action = np.zeros(env.action_space.shape[0])
-        sl = env.action_slices[0]
-        for _ in range(max_steps):
-            err = target - env._d.site_xpos[ref["site"]]
-            if np.linalg.norm(err) < 0.002:
-                break
-            action[sl.start : sl.start + 3] = np.clip(err / 0.05, -1.0, 1.0)
-            action[sl.stop - 1] = -1.0  # open
-            rs.step(action[env._rs_order])
+        _drive_grip_site(env, lambda: target, tol=0.002, gain=0.05, max_steps=max_steps)
         robot.init_qpos = np.array(env._d.qpos[ref["qpos"]], dtype=np.float64)
     finally:
         robot.initialization_noise = noise
 
 
 def _scripted_grasp(env: RobosuiteGoalEnv, max_steps: int = 40, close_steps: int = 6) -> bool:
-    """Drive arm 0's grip site onto the cube (gripper open), then close the gripper for `close_steps` control steps.
-    Returns whether it reached the cube and closed on it within `max_steps`."""
-    rs, ref, sl = env.robosuite_env, env._arm_refs[0], env.action_slices[0]
-    action = np.zeros(env.action_space.shape[0])
-    closing = 0
-    for _ in range(max_steps):
-        err = env._d.xpos[env._body_id] - env._d.site_xpos[ref["site"]]
-        if closing == 0 and np.linalg.norm(err) > 0.008:
-            action[sl.start : sl.start + 3] = np.clip(err / 0.04, -1.0, 1.0)
-            action[sl.stop - 1] = -1.0  # open
-        else:
-            closing += 1
-            action[sl.start : sl.stop - 1] = 0.0
-            action[sl.stop - 1] = 1.0  # close
-            if closing > close_steps:
-                break
-        rs.step(action[env._rs_order])
-    rs.sim.forward()
-    return closing > close_steps
+    """Drive arm 0's grip site onto the cube (gripper open), then close the gripper for `close_steps` control steps,
+    all within `max_steps`. Returns whether it reached the cube and closed on it in time."""
+    approach, reached = _drive_grip_site(env, lambda: env._d.xpos[env._body_id], tol=0.008, gain=0.04, max_steps=max_steps)
+    left = max_steps - approach
+    if reached:
+        sl = env.action_slices[0]
+        action = np.zeros(env.action_space.shape[0])
+        action[sl.stop - 1] = 1.0  # close, arm still
+        for _ in range(min(close_steps, left)):
+            env.robosuite_env.step(action[env._rs_order])
+    env.robosuite_env.sim.forward()
+    return reached and left > close_steps
 
 
 def _task_class(task: str) -> type:

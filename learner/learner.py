@@ -329,11 +329,7 @@ class Learner:
             "actors_alive": self.actors.count,
             "eval_return": res.mean_return if res else None,
             "eval_episodes": res.episodes if res else None,
-            "eval_robosuite_success": (
-                res.flag_counts.get("robosuite_success", 0) / res.episodes
-                if res and res.episodes and "robosuite_success" in res.flag_counts
-                else None
-            ),
+            "eval_robosuite_success": res.flag_rate("robosuite_success") if res else None,
             "replay_rejected": self.status.rejected,
             "final": int(final),
         }

@@ -33,6 +33,7 @@ def test_successes_returns_and_flags_come_from_the_last_step():
     res = run_episodes(_ScriptedEnv(), lambda o, g: np.zeros((1, 2), np.float32), episodes=6, seed=0)
     assert (res.episodes, res.successes, res.mean_return) == (6, 3, -3.0)  # seeds 0, 2, 4 succeed
     assert res.flag_counts == {"flag": 2}  # seeds 0 and 3; the non-boolean "n" is not a flag
+    assert res.flag_rate("flag") == 2 / 6 and res.flag_rate("robosuite_success") is None
 
 
 def test_random_policy_and_wilson_interval():
