@@ -33,7 +33,7 @@ from common.messages import (
     key_stats,
     key_weights,
 )
-from common.policy import NumpyPolicy, explore
+from common.policy import EpisodeNoise, NumpyPolicy
 
 
 class WeightsSlot:
@@ -132,11 +132,13 @@ class ActorProcess:
         if w is not None and (self.policy is None or w.policy_version != self.policy.version):
             self.policy = NumpyPolicy(w)
 
-    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        m = self.spec.max_action
-        if self.policy is None:
-            return self.rng.uniform(-m, m, size=(obs.shape[0], self.spec.act_dim)).astype(np.float32)
-        return explore(self.policy(obs, goal), self.rng, self.cfg.noise_eps, self.cfg.random_eps, m)
+    def act(self, obs: np.ndarray, goal: np.ndarray, noise: EpisodeNoise, t: int) -> np.ndarray:
+        """explore(pi(o, g)) with step t's pre-drawn noise; uniform random actions until the first weights arrive.
+        When every row's action is to be replaced by a uniform one (random_eps ** M of the steps), pi is not computed:
+        the actions are the same, without the forward pass."""
+        if self.policy is None or noise.pick[t].all():
+            return noise.uniform[t].copy()
+        return noise.apply(self.policy(obs, goal), t)
 
     def collect(self, seed: int | None = None) -> Episodes:
         """Run one episode in each environment, in lockstep."""
@@ -145,8 +147,9 @@ class ActorProcess:
         ag = np.zeros((m, t_max + 1, s.goal_dim), np.float32)
         g = np.zeros((m, t_max, s.goal_dim), np.float32)
         acts = np.zeros((m, t_max, s.act_dim), np.float32)
-        success = np.zeros(m, np.float32)
-        ret = np.zeros(m, np.float32)
+        ret = [0.0] * m
+        infos: list[dict] = [{}] * m
+        noise = EpisodeNoise(self.rng, t_max, m, s.act_dim, self.cfg.noise_eps, self.cfg.random_eps, s.max_action)
         self._refresh_policy()
         version = self.policy.version if self.policy is not None else 0
         cur_g = np.zeros((m, s.goal_dim), np.float32)
@@ -156,18 +159,17 @@ class ActorProcess:
         t0 = time.monotonic()
         for t in range(t_max):
             self._refresh_policy()
-            a = self.act(obs[:, t], cur_g)
+            a = self.act(obs[:, t], cur_g, noise, t)
             acts[:, t] = a
             g[:, t] = cur_g
             for i, env in enumerate(self.envs):
-                ob, r, _term, _trunc, info = env.step(a[i])
+                ob, r, _term, _trunc, infos[i] = env.step(a[i])
                 obs[i, t + 1], ag[i, t + 1] = ob["observation"], ob["achieved_goal"]
                 cur_g[i] = ob["desired_goal"]
                 ret[i] += r
-                if t == t_max - 1:
-                    success[i] = float(info.get("is_success", 0.0))
         self._step_time += time.monotonic() - t0
-        return Episodes(self.cfg.actor_id, version, obs, ag, g, acts, success, ret)
+        success = np.array([float(info.get("is_success", 0.0)) for info in infos], np.float32)
+        return Episodes(self.cfg.actor_id, version, obs, ag, g, acts, success, np.array(ret, np.float32))
 
     def wait_until_replay_alive(self, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

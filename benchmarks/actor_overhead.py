@@ -1,16 +1,18 @@
 """Env steps/s of a real actor against raw stepping of the same environments.
 
-Value: `actors.actor.ActorProcess.run` (numpy policy from broadcast weights, exploration noise, one `Episodes` message
-per round of `envs_per_actor` episodes, streamed over real Zenoh on loopback) in this process, with a real replay
-server (`ReplayServer` + `ReplayService`, rate limiter off) in a child process that also broadcasts default-size
-`Weights` at the learner's usual rate (5/s), so the actor decodes and swaps policies as it does in training.
+Value: an `actors.actor.ActorProcess` doing its own per-round work -- `collect()` (numpy policy from broadcast weights,
+exploration noise, M lockstepped episodes), `Episodes.encode()` and the put on its Zenoh publisher, and its stats
+message once a second, i.e. the body of `ActorProcess.run` -- over real Zenoh on loopback to a real replay server
+(`ReplayServer` + `ReplayService`, rate limiter off) in a child process, which also broadcasts default-size `Weights`
+at the learner's usual rate (5/s), so the actor decodes and swaps policies as it does in training.
 Baseline: the same number of the same environments stepped in lockstep with uniform random actions, same process.
-Both are timed over whole rounds (reset + T steps), in alternating windows, and the medians are compared.
 
-The value and baseline are env steps per CPU-second of this process (all its threads, Zenoh's included): what each
-would reach on one dedicated core. On a shared, oversubscribed machine wall-clock rates measure the scheduler's share
-more than the code (with autogroup scheduling the actor, whose replay child keeps a second core busy in the same
-group, was measured at 2-3x the raw loop's wall-clock rate); the wall-clock rates are reported beside them.
+The two alternate round by round (one round = reset + T lockstep steps of the M environments, 0.1 s on Fetch), so the
+drift of a shared VM's speed, which moves whole-window measurements by +-10% here, hits both sides alike. Rates are
+env steps per CPU-second of this process (what each side would reach on one dedicated core): each round's CPU time of
+the stepping thread, and *all* CPU time of the process's other threads (Zenoh's rx / tx, the weights decode) is
+charged to the actor, since raw stepping starts no threads. Wall-clock rates are reported beside them. The spread is
+the range of the ratio over blocks of consecutive rounds.
 """
 
 from __future__ import annotations
@@ -43,57 +45,42 @@ DESCRIPTION = "env steps/s of a real actor streaming to a replay server over Zen
 WEIGHTS_HZ = 5.0
 
 
-def raw_steps_per_s(envs: list, seconds: float, rng: np.random.Generator) -> tuple[float, float]:
-    """(env steps per wall second, per CPU second of this process) over whole rounds of reset + T lockstep steps with
-    random actions, for at least `seconds`."""
+def raw_round(envs: list, rng: np.random.Generator, horizon: int, high: float) -> int:
+    """One round of raw stepping: reset, then `horizon` lockstep steps with uniform random actions; env steps done."""
     act_dim = envs[0].action_space.shape[0]
-    high = float(np.max(envs[0].action_space.high))
-    horizon = envs[0].spec.max_episode_steps
-    steps = 0
-    t0, c0 = time.monotonic(), time.process_time()
-    while time.monotonic() - t0 < seconds:
-        for env in envs:
-            env.reset()
-        for _ in range(horizon):
-            a = rng.uniform(-high, high, size=(len(envs), act_dim)).astype(np.float32)
-            for i, env in enumerate(envs):
-                env.step(a[i])
-        steps += horizon * len(envs)
-    return steps / (time.monotonic() - t0), steps / (time.process_time() - c0)
+    for env in envs:
+        env.reset()
+    for _ in range(horizon):
+        a = rng.uniform(-high, high, size=(len(envs), act_dim)).astype(np.float32)
+        for i, env in enumerate(envs):
+            env.step(a[i])
+    return horizon * len(envs)
 
 
-def actor_steps_per_s(cfgs: dict, session, run_id: str, seconds: float) -> tuple[float, float, float]:
-    """(env steps per wall second, per CPU second of this process -- Zenoh threads included --, in-loop stepping
-    steps/s) of a fresh ActorProcess running in a thread, over whole rounds."""
+class ActorRounds:
+    """An ActorProcess's per-round work, one round per call, as `ActorProcess.run` does it."""
+
+    def __init__(self, actor, stats_every_s: float) -> None:
+        self.actor = actor
+        self.stats_every_s = stats_every_s
+        self.next_stats = 0.0
+
+    def __call__(self) -> int:
+        a = self.actor
+        eps = a.collect()
+        a._pub.put(eps.encode())
+        a.env_steps += eps.n * eps.horizon
+        a.episodes += eps.n
+        a._success.extend(eps.success.tolist())
+        if time.monotonic() >= self.next_stats:
+            a.publish_stats()
+            self.next_stats = time.monotonic() + self.stats_every_s
+        return eps.n * eps.horizon
+
+
+def measure(env_id: str, seconds: float, block: int, children: Children, session, endpoint: str) -> dict:
+    """Raw rounds and actor rounds, alternating, until each side has run `seconds` of wall-clock time."""
     from actors.actor import ActorProcess
-
-    stop = threading.Event()
-    actor = ActorProcess(cfgs, session, run_id, stop)
-    thread = threading.Thread(target=actor.run, name="bench-actor", daemon=True)
-    thread.start()
-    try:
-        wait_for(lambda: actor.weights.latest is not None, 30.0, "weights from the replay child")
-        # Two rounds of warm-up, so the policy (not the random start-up actions) is acting.
-        wait_for(lambda: actor.env_steps >= 2 * actor.spec.horizon * len(actor.envs), 60.0, "the actor's first rounds")
-        start_steps = actor.env_steps
-        wait_for(lambda: actor.env_steps > start_steps, 30.0, "a round boundary", interval=0.002)
-        t_a, c_a, s_a, st_a = time.monotonic(), time.process_time(), actor.env_steps, actor._step_time
-        t_b, c_b, s_b, st_b = t_a, c_a, s_a, st_a
-        while time.monotonic() - t_a < seconds or s_b == s_a:
-            s = actor.env_steps
-            if s != s_b:
-                t_b, c_b, s_b, st_b = time.monotonic(), time.process_time(), s, actor._step_time
-            time.sleep(0.005)
-        n = s_b - s_a
-        return n / (t_b - t_a), n / (c_b - c_a), n / max(1e-9, st_b - st_a)
-    finally:
-        stop.set()
-        thread.join(timeout=30.0)
-        actor.close()
-
-
-def measure(env_id: str, rounds: int, seconds: float, children: Children, session, endpoint: str) -> dict:
-    """Alternating windows of raw stepping and of a real actor, with a replay child connected to `endpoint`."""
     from common.envs import make_env
     from common.messages import Stats, key_stats
 
@@ -111,40 +98,70 @@ def measure(env_id: str, rounds: int, seconds: float, children: Children, sessio
     sub = session.declare_subscriber(key_stats(run_id, "replay"), on_stats)
     cfgs = default_cfgs(env_id)
     envs = [make_env(env_id) for _ in range(cfgs["actor"].envs_per_actor)]
+    horizon = envs[0].spec.max_episode_steps
+    high = float(np.max(envs[0].action_space.high))
     rng = np.random.default_rng(0)
-    raw_steps_per_s(envs, 0.5, rng)  # warm-up
-    wall_base, wall_value, cpu_base, cpu_value, in_loop = [], [], [], [], []
+    actor = ActorProcess(cfgs, session, run_id, threading.Event())
+    rounds = ActorRounds(actor, cfgs["actor"].stats_every_s)
+    sides = {"raw": lambda: raw_round(envs, rng, horizon, high), "actor": rounds}
+    totals = {k: {"steps": 0, "cpu": 0.0, "wall": 0.0} for k in sides}
+    blocks: list[dict] = []
     try:
-        for r in range(rounds):
-            wb, cb = raw_steps_per_s(envs, seconds, rng)
-            wv, cv, il = actor_steps_per_s(cfgs, session, run_id, seconds)
-            for lst, x in ((wall_base, wb), (cpu_base, cb), (wall_value, wv), (cpu_value, cv), (in_loop, il)):
-                lst.append(x)
-            say(
-                NAME,
-                f"{env_id} round {r + 1}/{rounds}: per CPU-second raw {cb:.0f}, actor {cv:.0f} steps "
-                f"(ratio {cv / cb:.3f}); per wall second raw {wb:.0f}, actor {wv:.0f} (in-loop {il:.0f})",
-            )
+        wait_for(lambda: actor.weights.latest is not None, 30.0, "weights from the replay child")
+        wait_for(actor._replay_alive.is_set, 30.0, "the replay server's liveliness token")
+        for _ in range(2):  # warm-up: the policy (not start-up random actions) acts, caches are warm
+            for f in sides.values():
+                f()
+        cur = {k: {"steps": 0, "cpu": 0.0} for k in sides}
+        pairs = 0
+        c_start = time.process_time()
+        while min(t["wall"] for t in totals.values()) < seconds:
+            for name, f in sides.items():
+                t0, c0 = time.monotonic(), time.thread_time()
+                n = f()
+                c, w = time.thread_time() - c0, time.monotonic() - t0
+                for d in (totals[name], cur[name]):
+                    d["steps"] += n
+                    d["cpu"] += c
+                totals[name]["wall"] += w
+            pairs += 1
+            if pairs % block == 0:
+                blocks.append(cur)
+                cur = {k: {"steps": 0, "cpu": 0.0} for k in sides}
+        process_cpu = time.process_time() - c_start
+        other_threads = max(0.0, process_cpu - totals["raw"]["cpu"] - totals["actor"]["cpu"])
         wait_for(lambda: received["env_steps"] > 0, 5.0, "the replay server's stats")
     finally:
         sub.undeclare()
-        for env in envs:
+        actor.close()
+        for env in envs + actor.envs:
             env.close()
+    raw, act = totals["raw"], totals["actor"]
+    value = act["steps"] / (act["cpu"] + other_threads)
+    baseline = raw["steps"] / raw["cpu"]
+    block_ratios = [
+        (b["actor"]["steps"] / b["actor"]["cpu"]) / (b["raw"]["steps"] / b["raw"]["cpu"]) for b in blocks if b["raw"]["cpu"] > 0
+    ]
     out = {
-        "value": median(cpu_value),
-        "baseline": median(cpu_base),
-        "wall_value": median(wall_value),
-        "wall_baseline": median(wall_base),
-        "in_loop": median(in_loop),
+        "value": value,
+        "baseline": baseline,
+        "ratio": ratio(value, baseline),
+        "wall_value": act["steps"] / act["wall"],
+        "wall_baseline": raw["steps"] / raw["wall"],
+        "rounds": pairs,
+        "other_threads_cpu_share": other_threads / (act["cpu"] + other_threads),
+        "block_ratio_median": median(block_ratios) if block_ratios else float("nan"),
+        "block_ratio_range": [min(block_ratios), max(block_ratios)] if block_ratios else [],
         "replay_env_steps": received["env_steps"],
     }
-    out["ratio"] = ratio(out["value"], out["baseline"])
     out["wall_ratio"] = ratio(out["wall_value"], out["wall_baseline"])
     say(
         NAME,
-        f"{env_id}: actor {out['value']:.0f} vs raw {out['baseline']:.0f} env steps per CPU-second -> ratio "
-        f"{out['ratio']:.3f}; wall clock {out['wall_value']:.0f} vs {out['wall_baseline']:.0f} -> "
-        f"{out['wall_ratio']:.3f} (replay server received {received['env_steps']} steps)",
+        f"{env_id}: {pairs} rounds each; actor {value:.0f} vs raw {baseline:.0f} env steps per CPU-second -> ratio "
+        f"{out['ratio']:.3f} (other threads {out['other_threads_cpu_share']:.1%} of the actor's CPU; blocks of {block} "
+        f"rounds: median {out['block_ratio_median']:.3f}, range {min(block_ratios, default=float('nan')):.3f}-"
+        f"{max(block_ratios, default=float('nan')):.3f}); wall clock {out['wall_value']:.0f} vs "
+        f"{out['wall_baseline']:.0f} -> {out['wall_ratio']:.3f} (replay server received {received['env_steps']} steps)",
     )
     return out
 
@@ -154,13 +171,14 @@ def run(quick: bool = False) -> dict:
 
     say(NAME, load_note())
     envs = [FETCH_REACH] if quick else [FETCH_REACH, FETCH_PUSH, ROBOSUITE_LIFT]
-    rounds, seconds = (2, 4.0) if quick else (5, 6.0)  # rounds vary by +-5% on a shared VM: medians of 5
+    seconds = 8.0 if quick else 30.0  # per side and environment
     results = {}
     endpoint = loopback_endpoint()
     with open_session(listen_cfg(endpoint)) as session:
         for env_id in envs:
             with Children() as children:  # one replay child per environment: each serves one spec
-                results[env_id] = measure(env_id, rounds, seconds, children, session, endpoint)
+                block = 4 if env_id == ROBOSUITE_LIFT else 20  # rounds per block (Lift rounds are ~1 s, Fetch 0.1 s)
+                results[env_id] = measure(env_id, seconds, block, children, session, endpoint)
     head = results[FETCH_REACH]
     out = {
         "value": head["value"],
@@ -171,6 +189,9 @@ def run(quick: bool = False) -> dict:
         "wall_baseline": head["wall_baseline"],
         "wall_ratio": head["wall_ratio"],
         "env": FETCH_REACH,
+        "rounds": head["rounds"],
+        "block_ratio_range": head["block_ratio_range"],
+        "other_threads_cpu_share": head["other_threads_cpu_share"],
         "envs_per_actor": 2,
         "target_ratio": 0.90,
         "load": load_note(),
@@ -178,7 +199,8 @@ def run(quick: bool = False) -> dict:
     if ROBOSUITE_LIFT in results:
         lift = results[ROBOSUITE_LIFT]
         out.update(lift_value=lift["value"], lift_baseline=lift["baseline"], lift_ratio=lift["ratio"],
-                   lift_wall_ratio=lift["wall_ratio"], lift_target_ratio=0.95)
+                   lift_wall_ratio=lift["wall_ratio"], lift_target_ratio=0.95,
+                   lift_block_ratio_range=lift["block_ratio_range"])
     if FETCH_PUSH in results:
         push = results[FETCH_PUSH]
         out.update(
@@ -186,5 +208,6 @@ def run(quick: bool = False) -> dict:
             push_baseline=push["baseline"],
             push_ratio=push["ratio"],
             push_wall_ratio=push["wall_ratio"],
+            push_block_ratio_range=push["block_ratio_range"],
         )
     return out

@@ -5,7 +5,7 @@ updates) is driven the way `Learner.run` drives it: ``batch = source.next_batch(
 Value: the batches come from `ZenohBatchSource` (learner defaults: 2 batches per reply, 4 requests in flight) and a
 real `ReplayServer` (rate limiter off) in a child process. Baseline: `InProcessBatchSource` on a `ReplayService` filled
 with the same seed (the same content), sampled in the learner's own thread as `coop train --two-process` does.
-Alternating windows; medians. Updates per CPU-second of this process are reported beside the wall-clock rates.
+Alternating 1.5 s windows (8 pairs quick, 20 full); medians, and the median of the per-pair ratios. Updates per CPU-second of this process are reported beside the wall-clock rates.
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ def run(quick: bool = False) -> dict:
     from learner.learner import Learner
 
     say(NAME, load_note())
-    rounds, seconds = (4, 2.0) if quick else (6, 6.0)  # short alternating windows: drift hits both
+    # Many short alternating windows: this VM's speed drifts by +-10% within a minute, and drift must hit both sides.
+    rounds, seconds = (8, 1.5) if quick else (20, 1.5)
     cfgs = default_cfgs(FETCH_PUSH)
     lcfg, rcfg = cfgs["learner"], cfgs["replay"]
     endpoint = loopback_endpoint()
@@ -122,12 +123,15 @@ def run(quick: bool = False) -> dict:
         "batch_size": lcfg.batch_size,
         "replay_size": REPLAY_SIZE,
         "learner_waits": waits,
+        "pair_ratio_median": median([z / local for z, local in zip(wall_z, wall_l, strict=True)]),
+        "rounds": rounds,
         "load": load_note(),
     }
     say(
         NAME,
         f"Zenoh-fed {out['value']:.1f} vs in-process {out['baseline']:.1f} updates/s -> ratio {out['ratio']:.3f} "
-        f"(target >= {TARGET_RATIO}); per CPU-second ratio {out['per_cpu_s_ratio']:.3f}; the learner found no batch "
+        f"(target >= {TARGET_RATIO}); median of the {rounds} paired ratios {out['pair_ratio_median']:.3f}; per CPU-second "
+        f"ratio {out['per_cpu_s_ratio']:.3f}; the learner found no batch "
         f"ready {waits} times",
     )
     return out

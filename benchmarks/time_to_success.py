@@ -6,8 +6,8 @@ when the evaluated policy snapshot was taken.
 Baseline: the single-process classic loop (`benchmarks._common.classic_loop`, as in end_to_end) on FetchReach with the
 same evaluation schedule, stopped at its first evaluation >= 0.95; its acting + learning time (the evaluations, which
 the distributed learner runs in a background thread, are left out, which favours the baseline).
-Full mode adds FetchPush-v4 with 2 actors and batch 512 to 0.5 and 0.9 (eval every 10k steps, 20 episodes; about
-40 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With COOP_BENCH_PUSH_RUN_DIR=DIR
+Full mode adds FetchPush-v4 with the recipe in deploy/fetch_push.toml (2 actors, batch 512) to 0.5 and 0.9 (eval every
+10k steps, 20 episodes; about 25 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With COOP_BENCH_PUSH_RUN_DIR=DIR
 the FetchPush numbers are read from an existing run's DIR/metrics.csv instead of training again.
 """
 
@@ -34,6 +34,7 @@ DESCRIPTION = (
 REACH_THRESHOLD = 0.95
 REACH_BUDGET = 5000
 REACH_EVAL_EVERY = 500
+PUSH_RECIPE = Path(__file__).resolve().parents[1] / "deploy" / "fetch_push.toml"
 PUSH_BUDGET = 800_000
 PUSH_EVAL_EVERY = 10_000
 EVAL_EPISODES = 20
@@ -112,13 +113,11 @@ def push(rows_from: str | None) -> dict:
             f"(times on the learner's clock)",
         )
     else:
-        flags = [
+        flags = [  # the documented recipe, with this benchmark's budget and evaluation schedule
+            "--config",
+            str(PUSH_RECIPE),
             "--env",
             FETCH_PUSH,
-            "--actors",
-            "2",
-            "--batch-size",
-            "512",
             "--total-env-steps",
             str(PUSH_BUDGET),
             "--eval-every",

@@ -71,7 +71,10 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
             status_fn = None
         learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
         try:
-            print(f"[learner] run_id={run_id} device={learner.device} run_dir={run_dir}", flush=True)
+            print(
+                f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir}",
+                flush=True,
+            )
             learner.run()
         finally:
             source.close()

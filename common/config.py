@@ -168,6 +168,12 @@ class LearnerConfig:
     publish_every: int = _f(20, "Updates between weight broadcasts.")
     device: str = _f("cpu", "Torch device: cpu, cuda or auto.")
     torch_threads: int = _f(1, "Torch intra-op threads (leave cores to the actors).")
+    precision: str = _f(
+        "fp32",
+        "Hidden-layer compute dtype of the learner's networks: fp32, bf16 (autocast; output layers stay float32; "
+        "~1.7x cheaper updates on a CPU with AMX, but FetchPush learned worse with it in the one run measured) or "
+        "auto (bf16 on a CPU with AMX, else fp32).",
+    )
     prefetch: int = _f(4, "Outstanding batch requests kept in flight to the replay server.")
     checkpoint_every: int = _f(2000, "Updates between step-numbered checkpoints (latest.pt at every metrics row).")
     resume: bool = _f(False, "Resume networks, optimisers, normaliser and counters from checkpoints/latest.pt.")
@@ -179,6 +185,8 @@ class LearnerConfig:
             raise ConfigError(f"gamma: must be in (0, 1), got {self.gamma}")
         if not 0.0 <= self.polyak <= 1.0:
             raise ConfigError(f"polyak: must be in [0, 1], got {self.polyak}")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ConfigError(f"precision: must be fp32, bf16 or auto, got {self.precision!r}")
         if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device: must be cpu, cuda or auto, got {self.device!r}")
 

@@ -52,17 +52,35 @@ class NumpyPolicy:
         return x
 
 
+class EpisodeNoise:
+    """Baselines' HER exploration noise for a whole episode of `n` lockstepped environments, drawn in three vectorised
+    calls at its start (per-step draws were a third of the per-step cost of exploring, docs/performance.md).
+
+    Row (t, i): Gaussian noise of noise_eps x max_action, and with probability random_eps a uniformly random action
+    that replaces the noisy one."""
+
+    def __init__(
+        self, rng: np.random.Generator, horizon: int, n: int, act_dim: int, noise_eps: float, random_eps: float,
+        max_action: float = 1.0,
+    ) -> None:
+        self.max_action = np.float32(max_action)
+        self.gauss = rng.standard_normal((horizon, n, act_dim), dtype=np.float32)
+        self.gauss *= np.float32(noise_eps * max_action)
+        self.pick = rng.random((horizon, n, 1)) < random_eps
+        self.uniform = rng.uniform(-max_action, max_action, size=(horizon, n, act_dim)).astype(np.float32)
+
+    def apply(self, actions: np.ndarray, t: int) -> np.ndarray:
+        """explore(actions) for step t: a new float32 array, within the action bounds."""
+        u = actions + self.gauss[t]
+        _clip(u, -self.max_action, self.max_action, out=u)
+        np.copyto(u, self.uniform[t], where=self.pick[t])
+        return u
+
+
 def explore(
     actions: np.ndarray, rng: np.random.Generator, noise_eps: float, random_eps: float, max_action: float = 1.0
 ) -> np.ndarray:
-    """Baselines' HER exploration: Gaussian noise (noise_eps x max_action), clip, then with probability random_eps a
-    uniformly random action instead (per row). Returns a new float32 array."""
+    """Baselines' HER exploration for one step of `actions` [n, d]: Gaussian noise (noise_eps x max_action), clip, then
+    with probability random_eps a uniformly random action instead (per row). Returns a new float32 array."""
     n, d = actions.shape
-    u = rng.standard_normal((n, d), dtype=np.float32)
-    u *= np.float32(noise_eps * max_action)
-    u += actions
-    _clip(u, -max_action, max_action, out=u)
-    pick_random = rng.random(n) < random_eps
-    if pick_random.any():
-        u[pick_random] = rng.uniform(-max_action, max_action, size=(int(pick_random.sum()), d))
-    return u
+    return EpisodeNoise(rng, 1, n, d, noise_eps, random_eps, max_action).apply(actions.astype(np.float32), 0)

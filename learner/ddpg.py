@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from common.config import LearnerConfig
-from learner.networks import Actor, Critic
+from learner.networks import Actor, Critic, resolve_precision
 
 
 def td_target(rewards: torch.Tensor, q_next: torch.Tensor, gamma: float, clip_return: float | None) -> torch.Tensor:
@@ -56,6 +56,9 @@ class DDPG:
         self.max_action = max_action
         self.actor = Actor(obs_dim, goal_dim, act_dim, cfg.hidden, cfg.layers, max_action).to(device)
         self.critic = Critic(obs_dim, goal_dim, act_dim, cfg.hidden, cfg.layers, max_action).to(device)
+        self.compute_dtype = resolve_precision(cfg.precision, device)
+        for net in (self.actor, self.critic):
+            net.compute_dtype = self.compute_dtype
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):

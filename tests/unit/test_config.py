@@ -38,6 +38,8 @@ def test_errors_name_the_field():
         resolve(["zenoh"], _parse(["--mode", "satellite"]))
     with pytest.raises(ConfigError, match="grasp_start_prob"):
         resolve(["actor"], None, {"grasp_start_prob": 1.5})
+    with pytest.raises(ConfigError, match="precision"):
+        resolve(["learner"], _parse(["--precision", "fp8"]))
 
 
 def test_grasp_start_needs_robosuite_lift():

@@ -8,9 +8,9 @@ from torch import nn
 from common.config import LearnerConfig
 from common.messages import Weights
 from common.normalizer import Normalizer
-from common.policy import NumpyPolicy, explore
+from common.policy import EpisodeNoise, NumpyPolicy, explore
 from learner.ddpg import DDPG, actor_loss, critic_loss, soft_update, td_target
-from learner.networks import Actor
+from learner.networks import Actor, Critic, resolve_precision
 
 
 def test_td_target_hand_checked():
@@ -53,6 +53,44 @@ def test_update_lowers_critic_loss_on_fixed_batch():
     assert any(not torch.equal(x, y) for x, y in zip(before, agent.critic_target.parameters(), strict=False))
 
 
+def test_resolve_precision():
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert resolve_precision("fp32", cpu) is None
+    assert resolve_precision("bf16", cpu) is torch.bfloat16
+    assert resolve_precision("auto", cpu, fast_bf16=True) is torch.bfloat16
+    assert resolve_precision("auto", cpu, fast_bf16=False) is None  # emulated bfloat16 would be slower
+    assert resolve_precision("auto", cuda, fast_bf16=True) is None
+    with pytest.raises(ValueError, match="precision"):
+        resolve_precision("half", cpu)
+
+
+def test_bf16_hidden_layers_keep_float32_outputs():
+    torch.manual_seed(2)
+    actor, critic = Actor(10, 3, 4, 256, 3), Critic(10, 3, 4, 256, 3)
+    og, a = torch.randn(128, 13), torch.rand(128, 4) * 2 - 1
+    with torch.no_grad():
+        ref_pi, ref_q = actor(og), critic(og, a)
+        actor.compute_dtype = critic.compute_dtype = torch.bfloat16
+        pi, q = actor(og), critic(og, a)
+    assert pi.dtype == q.dtype == torch.float32
+    assert not torch.equal(pi, ref_pi)  # the hidden layers did run in bfloat16
+    torch.testing.assert_close(pi, ref_pi, atol=0.02, rtol=0.0)
+    torch.testing.assert_close(q, ref_q, atol=0.02, rtol=0.0)
+
+
+def test_bf16_update_lowers_critic_loss_and_keeps_float32_weights():
+    torch.manual_seed(0)
+    agent = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2, precision="bf16"), torch.device("cpu"))
+    assert agent.compute_dtype is torch.bfloat16 and agent.actor_target.compute_dtype is torch.bfloat16
+    og, nog = torch.randn(64, 7), torch.randn(64, 7)
+    a, r = torch.rand(64, 2) * 2 - 1, -torch.ones(64)
+    first = agent.update(og, a, r, nog).critic_loss
+    for _ in range(200):
+        last = agent.update(og, a, r, nog).critic_loss
+    assert last < 0.1 * first
+    assert all(p.dtype == torch.float32 for p in [*agent.actor.parameters(), *agent.critic.parameters()])
+
+
 def test_numpy_policy_matches_torch_actor():
     torch.manual_seed(1)
     obs_dim, goal_dim, act_dim = 10, 3, 4
@@ -81,3 +119,38 @@ def test_explore_bounds_and_random_share():
     big = (np.abs(u) > 0.8).any(axis=1).mean()
     assert abs(big - 0.3 * (1 - 0.8**4)) < 0.02
     assert np.array_equal(explore(a[:5], rng, 0.0, 0.0), a[:5])
+
+
+def test_episode_noise_rows_are_independent_and_whole_rows_are_replaced():
+    noise = EpisodeNoise(np.random.default_rng(3), 1000, 4, 3, noise_eps=0.2, random_eps=0.3, max_action=2.0)
+    a = np.full((4, 3), 1.9, np.float32)
+    u = np.stack([noise.apply(a, t) for t in range(1000)])  # [T, n, d]
+    assert u.dtype == np.float32 and u.min() >= -2.0 and u.max() <= 2.0
+    replaced = noise.pick[..., 0]
+    assert abs(replaced.mean() - 0.3) < 0.02
+    np.testing.assert_array_equal(u[replaced], noise.uniform[replaced])  # a random row is wholly uniform
+    kept = u[~replaced]
+    np.testing.assert_allclose(kept, np.clip(1.9 + noise.gauss[~replaced], -2.0, 2.0))
+    assert abs(noise.gauss.std() - 0.4) < 0.01  # noise_eps x max_action
+    assert not np.array_equal(u[0], u[1])
+
+
+def test_actor_skips_the_policy_only_when_every_row_is_replaced():
+    from types import SimpleNamespace
+
+    from actors.actor import ActorProcess
+
+    calls = []
+
+    def policy(obs, goal):
+        calls.append(obs.shape[0])
+        return np.zeros((obs.shape[0], 3), np.float32)
+
+    noise = EpisodeNoise(np.random.default_rng(5), 200, 2, 3, noise_eps=0.2, random_eps=0.3)
+    me = SimpleNamespace(policy=policy)
+    obs, goal = np.zeros((2, 5), np.float32), np.zeros((2, 2), np.float32)
+    for t in range(200):
+        a = ActorProcess.act(me, obs, goal, noise, t)
+        np.testing.assert_array_equal(a, noise.apply(np.zeros((2, 3), np.float32), t))  # same actions either way
+    assert len(calls) == int((~noise.pick[:, :, 0].all(axis=1)).sum())
+    assert len(calls) < 200
