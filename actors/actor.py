@@ -136,7 +136,7 @@ class ActorProcess:
         """explore(pi(o, g)) with step t's pre-drawn noise; uniform random actions until the first weights arrive.
         When every row's action is to be replaced by a uniform one (random_eps ** M of the steps), pi is not computed:
         the actions are the same, without the forward pass."""
-        if self.policy is None or noise.pick[t].all():
+        if self.policy is None or noise.all_random[t]:
             return noise.uniform[t].copy()
         return noise.apply(self.policy(obs, goal), t)
 

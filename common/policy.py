@@ -20,12 +20,16 @@ class NumpyPolicy:
         # Pre-transpose once so the forward pass is x @ W.T without a per-call transpose copy.
         *self._hidden, self._out = [(np.ascontiguousarray(w.T), b) for w, b in weights.layers]
         self._w = weights
-        # Normalisation of the concatenated (obs, goal) input in one pass: the same float32 arithmetic as
-        # `normalize` applied to each part (clip raw, subtract the mean, divide by the std, clip).
-        self._mean = np.concatenate([weights.obs_mean, weights.goal_mean]).astype(np.float32)
-        self._std = np.concatenate([weights.obs_std, weights.goal_std]).astype(np.float32)
-        self._clip_obs = np.float32(weights.clip_obs)
-        self._clip_range = np.float32(weights.clip_range)
+        # Normalisation of the concatenated (obs, goal) input in one pass. clip(norm(clip(x, +-clip_obs)), +-clip_range)
+        # equals clip(norm(x), lo, hi) with the raw bounds carried through the (increasing) affine map per feature, so
+        # one clip does both; norm(x) = x * (1 / std) - mean / std.
+        mean = np.concatenate([weights.obs_mean, weights.goal_mean]).astype(np.float64)
+        std = np.concatenate([weights.obs_std, weights.goal_std]).astype(np.float64)
+        c, r = float(weights.clip_obs), float(weights.clip_range)
+        self._scale = (1.0 / std).astype(np.float32)
+        self._shift = (-mean / std).astype(np.float32)
+        self._lo = np.maximum((-c - mean) / std, -r).astype(np.float32)
+        self._hi = np.minimum((c - mean) / std, r).astype(np.float32)
         self._max_action = np.float32(weights.max_action)
 
     @property
@@ -36,10 +40,9 @@ class NumpyPolicy:
         # In-place ufuncs on fresh arrays: this runs once per lockstep in every actor, where the per-call overhead of
         # np.clip's Python wrapper and of temporaries is a measurable share of an env step (docs/performance.md).
         x = np.concatenate([obs, goal], axis=-1, dtype=np.float32)
-        _clip(x, -self._clip_obs, self._clip_obs, out=x)
-        np.subtract(x, self._mean, out=x)
-        np.divide(x, self._std, out=x)
-        _clip(x, -self._clip_range, self._clip_range, out=x)
+        np.multiply(x, self._scale, out=x)
+        x += self._shift
+        _clip(x, self._lo, self._hi, out=x)
         for wt, b in self._hidden:
             x = x @ wt
             x += b
@@ -68,6 +71,7 @@ class EpisodeNoise:
         self.gauss *= np.float32(noise_eps * max_action)
         self.pick = rng.random((horizon, n, 1)) < random_eps
         self.uniform = rng.uniform(-max_action, max_action, size=(horizon, n, act_dim)).astype(np.float32)
+        self.all_random = self.pick.all(axis=(1, 2)).tolist()  # steps where no row keeps the policy's action
 
     def apply(self, actions: np.ndarray, t: int) -> np.ndarray:
         """explore(actions) for step t: a new float32 array, within the action bounds."""

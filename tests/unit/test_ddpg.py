@@ -110,6 +110,27 @@ def test_numpy_policy_matches_torch_actor():
     np.testing.assert_allclose(ours, ref, atol=1e-5)
 
 
+def test_numpy_policy_normalises_as_the_learner_does_beyond_the_raw_clip():
+    """The policy folds the raw clip (+-clip_obs) into the normalised one; inputs far outside it must still act as
+    the learner's clip-then-normalise (learner.Learner._inputs) says."""
+    torch.manual_seed(3)
+    obs_dim, goal_dim = 6, 3
+    actor = Actor(obs_dim, goal_dim, 2, 64, 2, max_action=1.0)
+    on, gn = Normalizer(obs_dim), Normalizer(goal_dim)
+    rng = np.random.default_rng(1)
+    on.update(rng.normal(150.0, 80.0, size=(500, obs_dim)))  # a mean near clip_obs: the raw clip decides
+    gn.update(rng.normal(0.0, 1e-4, size=(500, goal_dim)))  # a std at the normaliser's eps
+    w = Weights.decode(Weights(1, actor.numpy_layers(), on.mean, on.std, gn.mean, gn.std, 1.0, 200.0, 5.0).encode())
+    obs = rng.normal(150.0, 300.0, size=(256, obs_dim)).astype(np.float32)
+    obs[:8] = [[1e6], [-1e6], [200.0], [-200.0], [199.9], [250.0], [0.0], [np.float32(3e38)]]
+    goal = rng.normal(0.0, 0.05, size=(256, goal_dim)).astype(np.float32)
+    ours = NumpyPolicy(w)(obs, goal)
+    with torch.no_grad():
+        x = np.concatenate([on.normalize(np.clip(obs, -200, 200)), gn.normalize(np.clip(goal, -200, 200))], -1)
+        ref = actor(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+
+
 def test_explore_bounds_and_random_share():
     rng = np.random.default_rng(0)
     a = np.zeros((20000, 4), np.float32)
