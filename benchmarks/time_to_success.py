@@ -7,8 +7,8 @@ Baseline: the single-process classic loop (`benchmarks._common.classic_loop`, as
 same evaluation schedule, stopped at its first evaluation >= 0.95; its acting + learning time (the evaluations, which
 the distributed learner runs in a background thread, are left out, which favours the baseline).
 Full mode adds FetchPush-v4 with the recipe in deploy/fetch_push.toml (2 actors, batch 512) to 0.5 and 0.9 (eval every
-10k steps, 20 episodes; about 25 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With COOP_BENCH_PUSH_RUN_DIR=DIR
-the FetchPush numbers are read from an existing run's DIR/metrics.csv instead of training again.
+10k steps, 20 episodes; about 40 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
+COOP_BENCH_PUSH_RUN_DIR=DIR the FetchPush numbers are read from an existing run's DIR/metrics.csv instead.
 """
 
 from __future__ import annotations
