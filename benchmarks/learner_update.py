@@ -3,8 +3,8 @@ networks, batch 256 and 512, with the optimiser state of a long run.
 
 As configured: LearnerConfig's default precision (fp32), subnormals flushed to zero (`learner.learner.flush_denormals`)
 and glibc keeping freed memory (`common.threads.keep_freed_heap`). Baseline: float32 with neither, as the learner ran
-before. A third side adds `--precision bf16` (bfloat16 hidden layers: AMX matmuls), which is faster still but learned
-FetchPush worse in the one run measured (docs/performance.md), so it is opt-in.
+before. A third side adds `--precision bf16` (bfloat16 hidden layers: AMX matmuls), which is faster still; whether it
+learns as well is not settled (docs/performance.md), so it is opt-in.
 
 A long run's optimiser state is not a fresh one: in FetchPush checkpoints a third to a half of the hidden ReLU units are
 dead (zero gradient for every input), and Adam's moments of their weights decay to the smallest subnormal floats and

@@ -171,7 +171,7 @@ class LearnerConfig:
     precision: str = _f(
         "fp32",
         "Hidden-layer compute dtype of the learner's networks: fp32, bf16 (autocast; output layers stay float32; "
-        "~1.7x cheaper updates on a CPU with AMX, but FetchPush learned worse with it in the one run measured) or "
+        "~1.7x cheaper updates on a CPU with AMX; learning parity with fp32 not yet established) or "
         "auto (bf16 on a CPU with AMX, else fp32).",
     )
     prefetch: int = _f(4, "Outstanding batch requests kept in flight to the replay server.")
