@@ -90,6 +90,7 @@ class ActorProcess:
         self._success: deque = deque(maxlen=100)
         self._started = time.monotonic()
         self._step_time = 0.0
+        self._next_stats = 0.0  # when step_round next publishes stats
         self._pub = session.declare_publisher(
             key_episodes(run_id), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
         )
@@ -183,7 +184,6 @@ class ActorProcess:
             if self.stop.is_set():
                 return
             raise TimeoutError(f"actor {self.ident}: no replay server alive for run {self.run_id!r}")
-        next_stats = 0.0
         first = True
         while not self.stop.is_set():
             if not self._flow_open.is_set():
@@ -195,14 +195,20 @@ class ActorProcess:
                 break
             seed = self.run_cfg.seed * 1_000_003 + self.cfg.actor_id * 1000 if first else None
             first = False
-            eps = self.collect(seed)
-            self._pub.put(eps.encode())
-            self.env_steps += eps.n * eps.horizon
-            self.episodes += eps.n
-            self._success.extend(eps.success.tolist())
-            if time.monotonic() >= next_stats:
-                self.publish_stats()
-                next_stats = time.monotonic() + self.cfg.stats_every_s
+            self.step_round(seed)
+
+    def step_round(self, seed: int | None = None) -> int:
+        """One round: collect M episodes, put them on the episodes key, count them, publish stats when due. Returns
+        the env steps done."""
+        eps = self.collect(seed)
+        self._pub.put(eps.encode())
+        self.env_steps += eps.n * eps.horizon
+        self.episodes += eps.n
+        self._success.extend(eps.success.tolist())
+        if time.monotonic() >= self._next_stats:
+            self.publish_stats()
+            self._next_stats = time.monotonic() + self.cfg.stats_every_s
+        return eps.n * eps.horizon
 
     def publish_stats(self) -> None:
         elapsed = max(1e-9, time.monotonic() - self._started)

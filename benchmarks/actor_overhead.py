@@ -1,8 +1,8 @@
 """Env steps/s of a real actor against raw stepping of the same environments.
 
-Value: an `actors.actor.ActorProcess` doing its own per-round work -- `collect()` (numpy policy from broadcast weights,
-exploration noise, M lockstepped episodes), `Episodes.encode()` and the put on its Zenoh publisher, and its stats
-message once a second, i.e. the body of `ActorProcess.run` -- over real Zenoh on loopback to a real replay server
+Value: an `actors.actor.ActorProcess` doing its own per-round work, `ActorProcess.step_round` as `run` calls it --
+`collect()` (numpy policy from broadcast weights, exploration noise, M lockstepped episodes), `Episodes.encode()` and
+the put on its Zenoh publisher, and its stats message once a second -- over real Zenoh on loopback to a real replay server
 (`ReplayServer` + `ReplayService`, rate limiter off) in a child process, which also broadcasts default-size `Weights`
 at the learner's usual rate (5/s), so the actor decodes and swaps policies as it does in training.
 Baseline: the same number of the same environments stepped in lockstep with uniform random actions, same process.
@@ -57,27 +57,6 @@ def raw_round(envs: list, rng: np.random.Generator, horizon: int, high: float) -
     return horizon * len(envs)
 
 
-class ActorRounds:
-    """An ActorProcess's per-round work, one round per call, as `ActorProcess.run` does it."""
-
-    def __init__(self, actor, stats_every_s: float) -> None:
-        self.actor = actor
-        self.stats_every_s = stats_every_s
-        self.next_stats = 0.0
-
-    def __call__(self) -> int:
-        a = self.actor
-        eps = a.collect()
-        a._pub.put(eps.encode())
-        a.env_steps += eps.n * eps.horizon
-        a.episodes += eps.n
-        a._success.extend(eps.success.tolist())
-        if time.monotonic() >= self.next_stats:
-            a.publish_stats()
-            self.next_stats = time.monotonic() + self.stats_every_s
-        return eps.n * eps.horizon
-
-
 def measure(env_id: str, seconds: float, block: int, children: Children, session, endpoint: str) -> dict:
     """Raw rounds and actor rounds, alternating, until each side has run `seconds` of wall-clock time."""
     from actors.actor import ActorProcess
@@ -102,8 +81,7 @@ def measure(env_id: str, seconds: float, block: int, children: Children, session
     high = float(np.max(envs[0].action_space.high))
     rng = np.random.default_rng(0)
     actor = ActorProcess(cfgs, session, run_id, threading.Event())
-    rounds = ActorRounds(actor, cfgs["actor"].stats_every_s)
-    sides = {"raw": lambda: raw_round(envs, rng, horizon, high), "actor": rounds}
+    sides = {"raw": lambda: raw_round(envs, rng, horizon, high), "actor": actor.step_round}
     totals = {k: {"steps": 0, "cpu": 0.0, "wall": 0.0} for k in sides}
     blocks: list[dict] = []
     try:

@@ -149,6 +149,9 @@ class ReplayConfig:
             raise ConfigError(f"min_size_to_sample: must be >= 1, got {self.min_size_to_sample}")
 
 
+PRECISIONS = ("fp32", "bf16", "auto")  # LearnerConfig.precision; learner.networks.resolve_precision maps them
+
+
 @dataclass
 class LearnerConfig:
     """DDPG learner (baselines' HER defaults)."""
@@ -185,8 +188,8 @@ class LearnerConfig:
             raise ConfigError(f"gamma: must be in (0, 1), got {self.gamma}")
         if not 0.0 <= self.polyak <= 1.0:
             raise ConfigError(f"polyak: must be in [0, 1], got {self.polyak}")
-        if self.precision not in ("fp32", "bf16", "auto"):
-            raise ConfigError(f"precision: must be fp32, bf16 or auto, got {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision: must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device: must be cpu, cuda or auto, got {self.device!r}")
 

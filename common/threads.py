@@ -28,8 +28,8 @@ def keep_freed_heap(threshold_bytes: int = 32 << 20) -> bool:
     `threshold_bytes` from the heap, not from fresh mmaps).
 
     A DDPG update allocates and frees dozens of 0.1-1 MB activation and gradient tensors; with glibc's defaults many of
-    them come from fresh pages, ~500 page faults per update of batch 512 (zeroing 2 MB), about a tenth of its CPU
-    time. After this call there are none. Returns False (and changes nothing) where the C library is not glibc."""
+    them come from fresh pages: 130-500 page faults per update of batch 512, each a zeroed 4 KiB page. After this call
+    there are 0-1 (`python -m benchmarks learner_update` counts them). Returns False (and changes nothing) where the C library is not glibc."""
     import ctypes
     import ctypes.util
 

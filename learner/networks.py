@@ -6,6 +6,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.config import PRECISIONS
+
 
 def mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
     mods: list[nn.Module] = []
@@ -15,9 +17,6 @@ def mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
         d = hidden
     mods.append(nn.Linear(d, out_dim))
     return nn.Sequential(*mods)
-
-
-PRECISIONS = ("fp32", "bf16", "auto")
 
 
 def cpu_has_fast_bf16() -> bool:

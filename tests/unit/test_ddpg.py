@@ -39,14 +39,20 @@ def test_soft_update():
     torch.testing.assert_close(a.weight, torch.full((1, 2), 0.95 * 1.0 + 0.05 * 3.0))
 
 
-def test_update_lowers_critic_loss_on_fixed_batch():
-    torch.manual_seed(0)
-    agent = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2), torch.device("cpu"))
+def _fit_fixed_batch(agent: DDPG, updates: int = 200) -> tuple[float, float]:
+    """(first, last) critic loss of `updates` updates on one fixed random batch."""
     og, nog = torch.randn(64, 7), torch.randn(64, 7)
     a, r = torch.rand(64, 2) * 2 - 1, -torch.ones(64)
     first = agent.update(og, a, r, nog).critic_loss
-    for _ in range(200):
+    for _ in range(updates):
         last = agent.update(og, a, r, nog).critic_loss
+    return first, last
+
+
+def test_update_lowers_critic_loss_on_fixed_batch():
+    torch.manual_seed(0)
+    agent = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2), torch.device("cpu"))
+    first, last = _fit_fixed_batch(agent)
     assert last < 0.1 * first
     before = [p.clone() for p in agent.critic_target.parameters()]
     agent.update_targets()
@@ -82,11 +88,7 @@ def test_bf16_update_lowers_critic_loss_and_keeps_float32_weights():
     torch.manual_seed(0)
     agent = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2, precision="bf16"), torch.device("cpu"))
     assert agent.compute_dtype is torch.bfloat16 and agent.actor_target.compute_dtype is torch.bfloat16
-    og, nog = torch.randn(64, 7), torch.randn(64, 7)
-    a, r = torch.rand(64, 2) * 2 - 1, -torch.ones(64)
-    first = agent.update(og, a, r, nog).critic_loss
-    for _ in range(200):
-        last = agent.update(og, a, r, nog).critic_loss
+    first, last = _fit_fixed_batch(agent)
     assert last < 0.1 * first
     assert all(p.dtype == torch.float32 for p in [*agent.actor.parameters(), *agent.critic.parameters()])
 
