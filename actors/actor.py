@@ -34,6 +34,7 @@ from common.messages import (
     key_weights,
 )
 from common.policy import EpisodeNoise, NumpyPolicy
+from common.transport import via_shared_memory
 
 
 class WeightsSlot:
@@ -44,8 +45,11 @@ class WeightsSlot:
         self._latest: Weights | None = None
         self.rejected = 0
         self.received = 0
+        self.via_shm = 0  # of those received, how many arrived in Zenoh shared memory
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        if via_shared_memory(sample.payload):
+            self.via_shm += 1
         try:
             w = Weights.decode(sample.payload.to_bytes())
         except MessageError:
@@ -220,6 +224,7 @@ class ActorProcess:
             "success": float(np.mean(self._success)) if self._success else float("nan"),
             "policy_version": self.policy.version if self.policy is not None else 0,
             "weights_rejected": self.weights.rejected,
+            "weights_via_shm": self.weights.via_shm,
             "flow_waits": self.flow_waits,
             "insert_allowed": self._flow_open.is_set(),
         }

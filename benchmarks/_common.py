@@ -76,16 +76,16 @@ def loopback_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_tcp_port()}"
 
 
-def listen_cfg(endpoint: str):
+def listen_cfg(endpoint: str, shared_memory: bool = True):
     from common.config import ZenohConfig
 
-    return ZenohConfig(mode="peer", listen=[endpoint])
+    return ZenohConfig(mode="peer", listen=[endpoint], shared_memory=shared_memory)
 
 
-def connect_cfg(endpoint: str):
+def connect_cfg(endpoint: str, shared_memory: bool = True):
     from common.config import ZenohConfig
 
-    return ZenohConfig(mode="peer", connect=[endpoint])
+    return ZenohConfig(mode="peer", connect=[endpoint], shared_memory=shared_memory)
 
 
 def bench_run_id(bench: str) -> str:

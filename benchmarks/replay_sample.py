@@ -3,8 +3,10 @@
 Value: `learner.batch_source.ZenohBatchSource` (the learner's defaults: 2 batches per reply, 4 requests in flight)
 drained as fast as it delivers, in this process, from a real `ReplayServer` (rate limiter off) in a child process
 holding a synthetic FetchPush buffer. Baseline: `InProcessBatchSource` (`ReplayService.sample`, one batch a call) on
-a service filled with the same seed, hence the same content. Alternating windows; medians. In full mode also the
-in-process cost against the replay size (10k, 100k, 1M transitions).
+a service filled with the same seed, hence the same content. Alternating windows; medians. Over Zenoh twice, from two
+replay children with the same content: with Zenoh shared memory on (the default; the value) and off (every byte over
+loopback TCP), with the share of replies that arrived in shared memory. In full mode also the in-process cost against
+the replay size (10k, 100k, 1M transitions).
 """
 
 from __future__ import annotations
@@ -48,24 +50,34 @@ def drain(source, seconds: float, warmup: int) -> float:
     return n / (time.monotonic() - t0)
 
 
-def sample_rates(service, session, run_id: str, batch_size: int, rounds: int, seconds: float, lcfg, rcfg) -> dict:
+def sample_rates(service, sessions: dict, run_id: str, batch_size: int, rounds: int, seconds: float, lcfg, rcfg) -> dict:
+    """Alternating windows: in-process, then over Zenoh through each session in `sessions` (name -> session)."""
     from learner.batch_source import InProcessBatchSource, ZenohBatchSource
 
-    local, remote = [], []
+    local: list[float] = []
+    remote: dict[str, list[float]] = {name: [] for name in sessions}
+    shm: dict[str, list[int]] = {name: [0, 0] for name in sessions}  # replies in shared memory, replies
     warmup = 2 * lcfg.prefetch * rcfg.batches_per_reply
     for r in range(rounds):
         local.append(drain(InProcessBatchSource(service, batch_size), seconds, 2))
-        source = ZenohBatchSource(session, run_id, batch_size, rcfg.batches_per_reply, lcfg.prefetch)
-        try:
-            remote.append(drain(source, seconds, warmup))
-        finally:
-            source.close()
+        for name, session in sessions.items():
+            source = ZenohBatchSource(session, run_id, batch_size, rcfg.batches_per_reply, lcfg.prefetch)
+            try:
+                remote[name].append(drain(source, seconds, warmup))
+            finally:
+                source.close()
+            shm[name][0] += source.replies_via_shm
+            shm[name][1] += source.replies
         say(
             NAME,
-            f"batch {batch_size}, round {r + 1}/{rounds}: over Zenoh {remote[-1]:.0f} batches/s, "
-            f"in-process {local[-1]:.0f} batches/s",
+            f"batch {batch_size}, round {r + 1}/{rounds}: "
+            + ", ".join(f"over Zenoh ({name}) {remote[name][-1]:.0f} batches/s" for name in sessions)
+            + f", in-process {local[-1]:.0f} batches/s",
         )
-    return {"zenoh": median(remote), "local": median(local)}
+    out = {name: median(v) for name, v in remote.items()}
+    out["local"] = median(local)
+    out["shm_share"] = {name: (a / b if b else 0.0) for name, (a, b) in shm.items()}
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -78,18 +90,23 @@ def run(quick: bool = False) -> dict:
     lcfg, rcfg = cfgs["learner"], cfgs["replay"]
     endpoint = loopback_endpoint()
     run_id = bench_run_id(NAME)
+    socket_endpoint = loopback_endpoint()
     results = {}
     with Children() as children:
-        ready = children.event()
-        children.start(
-            replay_server_child, listen_cfg(endpoint), run_id, FETCH_PUSH, REPLAY_SIZE, 0, 0.0, ready, name="replay"
-        )
+        # Two replay children with the same content: Zenoh shared memory on (the default) and off.
+        readies = [children.event(), children.event()]
+        for (ep, shm), ready in zip(((endpoint, True), (socket_endpoint, False)), readies, strict=True):
+            children.start(
+                replay_server_child, listen_cfg(ep, shm), run_id, FETCH_PUSH, REPLAY_SIZE, 0, 0.0, ready,
+                name="replay-shm" if shm else "replay-socket",
+            )
         service = prefilled_service(FETCH_PUSH, REPLAY_SIZE, seed=0)
-        say(NAME, f"replay holds {service.buffer.size:,} synthetic FetchPush transitions (both sides, same seed)")
-        wait_for(ready.is_set, 120.0, "the replay child")
-        with open_session(connect_cfg(endpoint)) as session:
+        say(NAME, f"replay holds {service.buffer.size:,} synthetic FetchPush transitions (every side, same seed)")
+        wait_for(lambda: all(r.is_set() for r in readies), 120.0, "the replay children")
+        with open_session(connect_cfg(endpoint)) as s_shm, open_session(connect_cfg(socket_endpoint, False)) as s_sock:
+            sessions = {"shared memory": s_shm, "socket": s_sock}
             for bs in (256, 1024):
-                results[bs] = sample_rates(service, session, run_id, bs, rounds, seconds, lcfg, rcfg)
+                results[bs] = sample_rates(service, sessions, run_id, bs, rounds, seconds, lcfg, rcfg)
         service.close()
     sizes = {}
     if not quick:
@@ -105,14 +122,24 @@ def run(quick: bool = False) -> dict:
             )
             svc.close()
             del svc
+    for bs in (256, 1024):
+        r = results[bs]
+        say(NAME, f"batch {bs}: shared memory / socket {ratio(r['shared memory'], r['socket']):.2f} "
+                  f"(replies in shared memory: {r['shm_share']['shared memory']:.0%} / {r['shm_share']['socket']:.0%})")
+    r256, r1024 = results[256], results[1024]
     out = {
-        "value": results[256]["zenoh"],
-        "baseline": results[256]["local"],
-        "ratio": ratio(results[256]["zenoh"], results[256]["local"]),
+        "value": r256["shared memory"],
+        "baseline": r256["local"],
+        "ratio": ratio(r256["shared memory"], r256["local"]),
         "unit": "batches/s (batch 256)",
-        "b1024_value": results[1024]["zenoh"],
-        "b1024_baseline": results[1024]["local"],
-        "b1024_ratio": ratio(results[1024]["zenoh"], results[1024]["local"]),
+        "b1024_value": r1024["shared memory"],
+        "b1024_baseline": r1024["local"],
+        "b1024_ratio": ratio(r1024["shared memory"], r1024["local"]),
+        "socket_value": r256["socket"],
+        "b1024_socket_value": r1024["socket"],
+        "shm_vs_socket": ratio(r256["shared memory"], r256["socket"]),
+        "b1024_shm_vs_socket": ratio(r1024["shared memory"], r1024["socket"]),
+        "shm_share": min(r256["shm_share"]["shared memory"], r1024["shm_share"]["shared memory"]),
         "replay_size": REPLAY_SIZE,
         "batches_per_reply": rcfg.batches_per_reply,
         "prefetch": lcfg.prefetch,

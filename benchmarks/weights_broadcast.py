@@ -6,6 +6,10 @@ learner's publisher settings; N child processes (N = 1 and 8) connected over loo
 of their decode (one clock for every process on a Linux machine). Latency = the last subscriber's decode time minus
 the moment before encoding began, since the learner encodes on every publish. One broadcast at a time.
 Baseline: `Weights.encode()` + `Weights.decode()` in this process.
+
+Each N is measured twice, in turn: with Zenoh shared memory on (`ZenohConfig.shared_memory`, the default: the payload
+crosses in a shared-memory pool, only a descriptor over the socket) and off (every byte over loopback TCP); the JSON
+line carries both and their ratio, and the share of broadcasts whose every copy did arrive in shared memory.
 """
 
 from __future__ import annotations
@@ -39,22 +43,29 @@ def subscriber_child(zcfg, run_id: str, ident: int, ready, stop) -> None:
     """Child: a WeightsSlot on the weights key; after each decode, a Stats ack with the version and the decode time."""
     from actors.actor import WeightsSlot
     from common.messages import Stats, key_stats, key_weights
-    from common.transport import open_session
+    from common.transport import open_session, via_shared_memory
 
     slot = WeightsSlot()
+    closing = threading.Lock()  # the callback thread may still be putting an ack when the child shuts down
     with open_session(zcfg) as session:
         ack = session.declare_publisher(key_stats(run_id, ACK_ROLE, ident))
+        open_ = [True]
 
         def on_weights(sample) -> None:
             slot.on_sample(sample)
             t = time.monotonic()
             w = slot.latest
             if w is not None:
-                ack.put(Stats(ACK_ROLE, str(ident), {"version": w.policy_version, "t": t}).encode())
+                shm = via_shared_memory(sample.payload)
+                with closing:
+                    if open_[0]:
+                        ack.put(Stats(ACK_ROLE, str(ident), {"version": w.policy_version, "t": t, "shm": shm}).encode())
 
         sub = session.declare_subscriber(key_weights(run_id), on_weights)
         ready.set()
         stop.wait(600)
+        with closing:
+            open_[0] = False
         sub.undeclare()
         ack.undeclare()
 
@@ -66,13 +77,16 @@ class Acks:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self.times: dict[int, dict[str, float]] = {}
+        self.shm: dict[int, dict[str, bool]] = {}  # whether each copy arrived in shared memory
 
     def on_sample(self, sample) -> None:
         from common.messages import Stats
 
         s = Stats.decode(sample.payload.to_bytes())
         with self._cond:
-            self.times.setdefault(int(s.values["version"]), {})[s.ident] = float(s.values["t"])
+            v = int(s.values["version"])
+            self.times.setdefault(v, {})[s.ident] = float(s.values["t"])
+            self.shm.setdefault(v, {})[s.ident] = bool(s.values.get("shm"))
             self._cond.notify_all()
 
     def wait_all(self, version: int, n: int, timeout: float) -> dict[str, float] | None:
@@ -86,24 +100,27 @@ class Acks:
             return dict(self.times[version])
 
 
-def broadcast_latencies(n: int, reps: int, weights) -> tuple[list[float], list[float]]:
-    """(publish -> last decode, publish -> last ack received) in seconds, `reps` broadcasts to `n` fresh children."""
+def broadcast_latencies(n: int, reps: int, weights, shared_memory: bool = True) -> tuple[list[float], list[float], float]:
+    """(publish -> last decode, publish -> last ack received) in seconds, `reps` broadcasts to `n` fresh children, and
+    the share of the timed broadcasts whose every copy arrived in shared memory."""
     import zenoh
 
     from common.messages import key_stats, key_weights
     from common.transport import open_session
 
-    run_id = bench_run_id(NAME) + f"-n{n}"
+    run_id = bench_run_id(NAME) + f"-n{n}-{'shm' if shared_memory else 'socket'}"
     endpoint = loopback_endpoint()
     acks = Acks()
-    lat, rtt = [], []
-    with open_session(listen_cfg(endpoint)) as session, Children() as children:
+    lat, rtt, all_shm = [], [], 0
+    with open_session(listen_cfg(endpoint, shared_memory)) as session, Children() as children:
         pub = session.declare_publisher(key_weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
         sub = session.declare_subscriber(key_stats(run_id, ACK_ROLE, "*"), acks.on_sample)
         try:
             readies = [children.event() for _ in range(n)]
             for i, ready in enumerate(readies):
-                children.start(subscriber_child, connect_cfg(endpoint), run_id, i, ready, name=f"weights-sub{i}")
+                children.start(
+                    subscriber_child, connect_cfg(endpoint, shared_memory), run_id, i, ready, name=f"weights-sub{i}"
+                )
             wait_for(lambda: all(r.is_set() for r in readies), 180.0, f"{n} subscriber processes", interval=0.05)
             # Warm-up: broadcast until one version reaches every subscriber (all routes are up), then a few more.
             version, warm = 0, 0
@@ -129,10 +146,11 @@ def broadcast_latencies(n: int, reps: int, weights) -> tuple[list[float], list[f
                     raise TimeoutError(f"version {version} reached {len(acks.times.get(version, {}))} of {n}")
                 lat.append(max(got.values()) - t0)
                 rtt.append(t_back - t0)
+                all_shm += all(acks.shm[version].values())
         finally:
             sub.undeclare()
             pub.undeclare()
-    return lat, rtt
+    return lat, rtt, all_shm / reps
 
 
 def run(quick: bool = False) -> dict:
@@ -152,24 +170,35 @@ def run(quick: bool = False) -> dict:
     local = local[5:]
     base = median(local)
     say(NAME, f"in-process encode + decode: median {base * 1e3:.2f} ms, p90 {percentile(local, 90) * 1e3:.2f} ms")
-    res = {}
+    res: dict[tuple[int, bool], dict] = {}
+    # Each N twice, Zenoh shared memory on (the default) and off (every byte over loopback TCP), alternated.
     for n in (1, 8):
-        lat, rtt = broadcast_latencies(n, reps, weights)
-        res[n] = {"median": median(lat), "p90": percentile(lat, 90), "rtt": median(rtt)}
-        say(
-            NAME,
-            f"N={n}: publish -> all decoded: median {res[n]['median'] * 1e3:.2f} ms, p90 {res[n]['p90'] * 1e3:.2f} "
-            f"ms (ack back at {res[n]['rtt'] * 1e3:.2f} ms) over {reps} broadcasts",
-        )
+        for shm in (True, False):
+            lat, rtt, shm_share = broadcast_latencies(n, reps, weights, shared_memory=shm)
+            r = res[(n, shm)] = {"median": median(lat), "p90": percentile(lat, 90), "rtt": median(rtt), "shm": shm_share}
+            say(
+                NAME,
+                f"N={n}, shared memory {'on ' if shm else 'off'}: publish -> all decoded: median "
+                f"{r['median'] * 1e3:.2f} ms, p90 {r['p90'] * 1e3:.2f} ms (ack back at {r['rtt'] * 1e3:.2f} ms) over "
+                f"{reps} broadcasts; every copy in shared memory in {100 * shm_share:.0f}% of them",
+            )
+    for n in (1, 8):
+        say(NAME, f"N={n}: shared memory on / off latency: {ratio(res[(n, True)]['median'], res[(n, False)]['median']):.2f}")
+    on1, on8, off1, off8 = res[(1, True)], res[(8, True)], res[(1, False)], res[(8, False)]
     return {
-        "value": res[1]["median"] * 1e3,
+        "value": on1["median"] * 1e3,
         "baseline": base * 1e3,
-        "ratio": ratio(res[1]["median"], base),
+        "ratio": ratio(on1["median"], base),
         "unit": "ms (N=1, median)",
-        "n1_p90_ms": res[1]["p90"] * 1e3,
-        "n8_ms": res[8]["median"] * 1e3,
-        "n8_p90_ms": res[8]["p90"] * 1e3,
-        "n8_ratio": ratio(res[8]["median"], base),
+        "n1_p90_ms": on1["p90"] * 1e3,
+        "n8_ms": on8["median"] * 1e3,
+        "n8_p90_ms": on8["p90"] * 1e3,
+        "n8_ratio": ratio(on8["median"], base),
+        "n1_socket_ms": off1["median"] * 1e3,
+        "n8_socket_ms": off8["median"] * 1e3,
+        "n1_shm_vs_socket": ratio(on1["median"], off1["median"]),
+        "n8_shm_vs_socket": ratio(on8["median"], off8["median"]),
+        "shm_share": min(on1["shm"], on8["shm"]),
         "payload_bytes": len(payload),
         "broadcasts": reps,
         "load": load_note(),

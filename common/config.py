@@ -88,6 +88,12 @@ class ZenohConfig:
     connect: list = _f([], "Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).", action="append")
     listen: list = _f([], "Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).", action="append")
     multicast_scouting: bool = _f(False, "Enable Zenoh multicast scouting (off: explicit endpoints only).")
+    shared_memory: bool = _f(
+        True,
+        "Zenoh shared memory for peers on the same host: payloads over 3 KB (episodes, weights, batches) travel "
+        "through a 16 MiB pool per process instead of the socket (Zenoh's transport optimisation; other hosts still "
+        "get the bytes over the network). Off: every byte over the socket.",
+    )
 
     def validate(self) -> None:
         if self.mode not in ("peer", "client", "router"):

@@ -231,6 +231,11 @@ def _json_clean(v: Any) -> Any:
 
 
 # ------------------------------------------------------------------------------------------------------ rendering
+def _of(part: Any, whole: Any) -> str:
+    """'part / whole' of two counters, '-' when a component does not report them."""
+    return "-" if part is None or whole is None else f"{_f(part)} / {_f(whole)}"
+
+
 def _f(v: Any, spec: str = ".3g") -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
@@ -288,6 +293,7 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             ("critic loss", _f(lv.get("critic_loss"), ".3g")),
             ("actor loss", _f(lv.get("actor_loss"), ".3g")),
             ("device", _f(lv.get("device"))),
+            ("batches via shm", _of(lv.get("batch_replies_via_shm"), lv.get("batch_replies"))),
             ("stats age s", _f(lv.get("age_s"), ".1f")),
         ]
     replay_rows = [("alive", _alive(rv["alive"]))]
@@ -304,6 +310,7 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             ("insert allowed", _f(rv.get("insert_allowed"))),
             ("rejected", _f(rv.get("rejected"))),
             ("train success", _f(rv.get("train_success"), ".2f")),
+            ("episodes via shm", _of(rv.get("episodes_via_shm"), rv.get("episode_messages"))),
             ("stats age s", _f(rv.get("age_s"), ".1f")),
         ]
     side = Table.grid(padding=(0, 3))

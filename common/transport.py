@@ -26,6 +26,9 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    # Same-host payloads above transport_optimization's threshold (3 KB) go through a shared-memory pool (16 MiB):
+    # a 0.5 MB weights message costs its publisher and each subscriber about half the CPU (docs/performance.md).
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(cfg.shared_memory)))
     # Keep retrying the connect endpoints instead of failing when a component starts before its peer.
     conf.insert_json5("connect/timeout_ms", "-1")
     conf.insert_json5("connect/exit_on_failure", "false")
@@ -39,6 +42,11 @@ def open_session(cfg: ZenohConfig) -> Iterator[zenoh.Session]:
         yield session
     finally:
         session.close()
+
+
+def via_shared_memory(payload: zenoh.ZBytes) -> bool:
+    """Whether a received payload arrived in Zenoh shared memory (same host, both sides with shared_memory on)."""
+    return payload.as_shm() is not None
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:

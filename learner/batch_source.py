@@ -13,6 +13,7 @@ from typing import Protocol
 import zenoh
 
 from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
+from common.transport import via_shared_memory
 from replay_server.service import ReplayService
 
 Batch = dict  # name -> np.ndarray [B, ...] for name in BATCH_FIELDS
@@ -61,6 +62,8 @@ class ZenohBatchSource:
         self.bad_replies = 0
         self.waits = 0  # 'wait' replies: the rate limiter held sampling back
         self.empty_waits = 0  # next_batch calls that found no batch ready (the learner waited for data)
+        self.replies = 0
+        self.replies_via_shm = 0  # of those, how many arrived in Zenoh shared memory
         self._threads = [threading.Thread(target=self._fetch, name=f"prefetch-{i}", daemon=True) for i in range(prefetch)]
         for t in self._threads:
             t.start()
@@ -73,6 +76,9 @@ class ZenohBatchSource:
                 for reply in replies:
                     if reply.ok is not None:
                         got = True
+                        self.replies += 1
+                        if via_shared_memory(reply.ok.payload):
+                            self.replies_via_shm += 1
                         try:
                             parts = _split(Batches.decode(reply.ok.payload.to_bytes()))
                         except MessageError:

@@ -380,6 +380,9 @@ class Learner:
             "device": str(self.device),
             "precision": self.precision,
         }
+        if hasattr(self.source, "replies_via_shm"):  # a ZenohBatchSource: how the batches travel
+            values["batch_replies"] = self.source.replies
+            values["batch_replies_via_shm"] = self.source.replies_via_shm
         self._stats_pub.put(Stats("learner", "0", values).encode())
 
     # ------------------------------------------------------------------ checkpoints

@@ -24,6 +24,7 @@ from common.messages import (
     key_sample,
     key_stats,
 )
+from common.transport import via_shared_memory
 from replay_server.service import ReplayService
 
 SAMPLE_WAIT_S = 0.5  # longest a query waits for the rate limiter before a 'wait' reply; learner get timeouts exceed it
@@ -37,6 +38,8 @@ class ReplayServer:
         self.stats_every_s = stats_every_s
         self.stop_event = threading.Event()
         self.bad_requests = 0
+        self.episode_messages = 0
+        self.episodes_via_shm = 0  # of those, how many arrived in Zenoh shared memory
         self._queries: queue.Queue = queue.Queue()
         self._stats_pub = session.declare_publisher(key_stats(run_id, "replay"), congestion_control=zenoh.CongestionControl.BLOCK)
         service._on_flow_change = lambda allowed: self.publish_stats()
@@ -48,6 +51,9 @@ class ReplayServer:
         self._worker.start()
 
     def _on_episodes(self, sample: zenoh.Sample) -> None:
+        self.episode_messages += 1
+        if via_shared_memory(sample.payload):
+            self.episodes_via_shm += 1
         self.service.insert_payload(sample.payload.to_bytes())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -84,6 +90,8 @@ class ReplayServer:
     def publish_stats(self) -> None:
         values = self.service.stats_values()
         values["bad_requests"] = self.bad_requests
+        values["episode_messages"] = self.episode_messages
+        values["episodes_via_shm"] = self.episodes_via_shm
         self._stats_pub.put(Stats("replay", "0", values).encode())
 
     def run(self, external_stop: threading.Event | None = None) -> None:

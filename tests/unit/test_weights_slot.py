@@ -3,6 +3,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import zenoh
 
 from actors.actor import WeightsSlot
 from common.messages import Weights
@@ -10,7 +11,7 @@ from common.messages import Weights
 
 def _sample(w: Weights | bytes):
     payload = w if isinstance(w, bytes) else w.encode()
-    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload))
+    return SimpleNamespace(payload=zenoh.ZBytes(payload))  # a real payload, not in shared memory
 
 
 def _weights(version: int, in_dim: int = 5, out_dim: int = 2) -> Weights:
