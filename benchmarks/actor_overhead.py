@@ -131,6 +131,7 @@ def measure(env_id: str, seconds: float, block: int, children: Children, session
         "block_ratio_median": median(block_ratios) if block_ratios else float("nan"),
         "block_ratio_range": [min(block_ratios), max(block_ratios)] if block_ratios else [],
         "replay_env_steps": received["env_steps"],
+        "envs_per_actor": len(envs),
     }
     out["wall_ratio"] = ratio(out["wall_value"], out["wall_baseline"])
     say(
@@ -170,7 +171,7 @@ def run(quick: bool = False) -> dict:
         "rounds": head["rounds"],
         "block_ratio_range": head["block_ratio_range"],
         "other_threads_cpu_share": head["other_threads_cpu_share"],
-        "envs_per_actor": 2,
+        "envs_per_actor": head["envs_per_actor"],
         "target_ratio": 0.90,
         "load": load_note(),
     }

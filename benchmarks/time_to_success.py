@@ -1,6 +1,7 @@
 """Wall-clock time and env steps until evaluation success reaches a threshold.
 
-Value: `coop train --actors 2 --env FetchReach-v4` (eval every 500 env steps, 20 episodes): seconds from the launch
+Value: `coop train --env FetchReach-v4` with the defaults (one actor, 4 environments; eval every 500 env steps, 20
+episodes): seconds from the launch
 to the first metrics row with eval_success >= 0.95: its wall_time_s, which counts from the launch and is stamped
 when the evaluated policy snapshot was taken.
 Baseline: the single-process classic loop (`benchmarks._common.classic_loop`, as in end_to_end) on FetchReach with the
@@ -29,7 +30,7 @@ from benchmarks._common import (
 
 NAME = "time_to_success"
 DESCRIPTION = (
-    "wall time / env steps to FetchReach 95% (coop train, 2 actors) vs the single-process loop; FetchPush 50/90%"
+    "wall time / env steps to FetchReach 95% (coop train, defaults) vs the single-process loop; FetchPush 50/90%"
 )
 REACH_THRESHOLD = 0.95
 REACH_BUDGET = 5000
@@ -44,8 +45,6 @@ def reach_distributed() -> dict:
     flags = [
         "--env",
         FETCH_REACH,
-        "--actors",
-        "2",
         "--total-env-steps",
         str(REACH_BUDGET),
         "--eval-every",
@@ -65,10 +64,10 @@ def reach_distributed() -> dict:
         for r in tr.rows
         if r.get("eval_success") is not None
     ]
-    say(NAME, f"coop train --actors 2, {FETCH_REACH}: evaluations (env_steps, wall_s, success) {evals}")
+    say(NAME, f"coop train (defaults), {FETCH_REACH}: evaluations (env_steps, wall_s, success) {evals}")
     say(
         NAME,
-        f"coop train --actors 2, {FETCH_REACH}: {REACH_THRESHOLD:.0%} at {offset + wall:.1f} s from the launch "
+        f"coop train (defaults), {FETCH_REACH}: {REACH_THRESHOLD:.0%} at {offset + wall:.1f} s from the launch "
         f"(the learner printed its first line {tr.learner_start_s:.1f} s in), {steps:.0f} env steps; "
         f"the whole {REACH_BUDGET}-step run took {tr.wall_s:.1f} s",
     )

@@ -38,7 +38,7 @@ class RunConfig:
     total_env_steps: int = _f(5000, "Training budget in env steps (transitions inserted into replay).")
     eval_every: int = _f(1000, "Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = _f(10, "Episodes per evaluation.")
-    actors: int = _f(1, "Number of actor processes (`coop train`; on 2 cores one actor with 2 envs is fastest).")
+    actors: int = _f(1, "Number of actor processes (`coop train`; on 2 cores one actor is fastest).")
     two_process: bool = _f(False, "Local two-process test mode: replay server + learner in one process, one actor.")
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")
     start_timeout_s: float = _f(120.0, "Seconds to wait for components to come up before giving up.")
@@ -108,7 +108,11 @@ class ActorConfig:
     """An actor process: environments, exploration, reporting."""
 
     actor_id: int = _f(0, "Index of this actor (seeds, keys and stats).")
-    envs_per_actor: int = _f(2, "Environments stepped in lockstep by one actor process.")
+    envs_per_actor: int = _f(
+        4,
+        "Environments stepped in lockstep by one actor process: one policy pass serves all of them, so more "
+        "environments per actor cost less per env step (docs/performance.md).",
+    )
     noise_eps: float = _f(0.2, "Gaussian exploration noise, as a fraction of the action bound.")
     random_eps: float = _f(0.3, "Probability of a uniformly random action instead of the policy's.")
     stats_every_s: float = _f(1.0, "Seconds between actor stats messages.")
