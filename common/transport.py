@@ -27,7 +27,7 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     # Same-host payloads above transport_optimization's threshold (3 KB) go through a shared-memory pool (16 MiB):
-    # a 0.5 MB weights message costs its publisher and each subscriber about half the CPU (docs/performance.md).
+    # a 0.5 MB weights message costs its publisher and each subscriber ~0.6x the CPU (docs/performance.md).
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(cfg.shared_memory)))
     # Keep retrying the connect endpoints instead of failing when a component starts before its peer.
     conf.insert_json5("connect/timeout_ms", "-1")
