@@ -47,9 +47,9 @@ def subscriber_child(zcfg, run_id: str, ident: int, ready, stop) -> None:
 
     slot = WeightsSlot()
     closing = threading.Lock()  # the callback thread may still be putting an ack when the child shuts down
+    acking = True
     with open_session(zcfg) as session:
         ack = session.declare_publisher(key_stats(run_id, ACK_ROLE, ident))
-        open_ = [True]
 
         def on_weights(sample) -> None:
             slot.on_sample(sample)
@@ -58,14 +58,14 @@ def subscriber_child(zcfg, run_id: str, ident: int, ready, stop) -> None:
             if w is not None:
                 shm = via_shared_memory(sample.payload)
                 with closing:
-                    if open_[0]:
+                    if acking:
                         ack.put(Stats(ACK_ROLE, str(ident), {"version": w.policy_version, "t": t, "shm": shm}).encode())
 
         sub = session.declare_subscriber(key_weights(run_id), on_weights)
         ready.set()
         stop.wait(600)
         with closing:
-            open_[0] = False
+            acking = False
         sub.undeclare()
         ack.undeclare()
 
