@@ -38,7 +38,11 @@ def _check_run_dir(run_dir, n_actors):
     return last
 
 
-@pytest.mark.parametrize("mode", [["--two-process"], ["--actors", "2"]], ids=["two-process", "two-actors"])
+# Two actors keep 2 envs each: 4 environments in all, like the one-actor default (2 x 4 = 8 environments learns FetchReach
+# more slowly over 5,000 steps, docs/performance.md finding 13).
+@pytest.mark.parametrize(
+    "mode", [["--two-process"], ["--actors", "2", "--envs-per-actor", "2"]], ids=["two-process", "two-actors"]
+)
 def test_train_fetch_reach_learns(tmp_path, mode):
     run_dir = tmp_path / "run"
     proc = coop("train", *mode, "--env", "FetchReach-v4", "--total-env-steps", str(BUDGET), "--eval-every", "1000",
