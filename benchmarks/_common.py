@@ -153,8 +153,8 @@ class Children:
 # ------------------------------------------------------------------------------------------------------ configs
 def default_cfgs(env_id: str = FETCH_PUSH, seed: int = 0) -> dict:
     """Every component's default configuration, as `coop train` would resolve it with no flags."""
-    from common.cli import COMPONENT_SECTIONS
     from common.config import resolve
+    from coop.cli import COMPONENT_SECTIONS
 
     cfgs = resolve(COMPONENT_SECTIONS["train"])
     cfgs["env"].env = env_id
@@ -314,7 +314,7 @@ def run_coop_train(flags: list[str], timeout_s: float, bench: str, keep_dir: boo
     from learner.metrics import read_metrics
 
     run_dir = Path(tempfile.mkdtemp(prefix=f"coop-{bench}-"))
-    argv = [sys.executable, "-m", "common.cli", "train", *flags, "--run-dir", str(run_dir)]
+    argv = [sys.executable, "-m", "coop", "train", *flags, "--run-dir", str(run_dir)]
     env = dict(os.environ)
     for var in THREAD_VARS:
         env.setdefault(var, "1")

@@ -25,9 +25,11 @@ TASKS = ("Lift", "TwoArmLift")
 
 
 def _raw_env(task: str, horizon: int) -> Any:
-    import robosuite as suite
+    from common.envs.quiet import quiet_robosuite_import
+    from common.envs.robosuite import DEFAULT_ROBOTS, controller_configs
 
-    from common.robosuite_envs import DEFAULT_ROBOTS, controller_configs
+    quiet_robosuite_import()
+    import robosuite as suite
 
     robots = DEFAULT_ROBOTS[task]
     return suite.make(
@@ -106,7 +108,7 @@ def run(quick: bool = False) -> dict:
     """Measure and print; returns the benchmark record (value = wrapped TwoArmLift steps/s, baseline = raw)."""
     import logging
 
-    from common.robosuite_envs import DEFAULT_HORIZON, make_robosuite_env
+    from common.envs.robosuite import DEFAULT_HORIZON, make_robosuite_env
 
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     warmup, steps, rounds = (20, 60, 3) if quick else (100, 1000, 3)

@@ -14,7 +14,6 @@ import zenoh
 
 from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
 from common.transport import via_shared_memory
-from replay_server.service import ReplayService
 
 Batch = dict  # name -> np.ndarray [B, ...] for name in BATCH_FIELDS
 
@@ -30,10 +29,17 @@ def _split(batches: Batches) -> list[tuple[Batch, ReplayStatus]]:
     return [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status) for i in range(n)]
 
 
-class InProcessBatchSource:
-    """Samples straight from a `ReplayService` in the same process (two-process mode, tests, baselines)."""
+class Sampler(Protocol):
+    """What the in-process source needs of a replay service (`replay_server.service.ReplayService` is one)."""
 
-    def __init__(self, service: ReplayService, batch_size: int) -> None:
+    def sample(self, batch_size: int, n_batches: int, timeout: float) -> Batches | None: ...
+
+
+class InProcessBatchSource:
+    """Samples straight from a `ReplayService` in the same process (two-process mode, tests, baselines); the
+    learner reaches it only through the `Sampler` protocol, so learner/ does not import replay_server/."""
+
+    def __init__(self, service: Sampler, batch_size: int) -> None:
         self.service = service
         self.batch_size = batch_size
 

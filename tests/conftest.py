@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
@@ -51,3 +52,18 @@ def tiny_spec():
     from common.envs import EnvSpec
 
     return EnvSpec(obs_dim=4, goal_dim=3, act_dim=2, horizon=10, max_action=1.0)
+
+
+@pytest.fixture(scope="session")
+def offscreen_gl() -> None:
+    """For tests that render off-screen: skip, with the reason and the package to install, where MuJoCo cannot make
+    a GL context; with COOP_REQUIRE_GL=1 (set by .ci/run) fail instead, so CI always renders."""
+    from common.envs.rendering import offscreen_gl_problem, rendering_env
+
+    os.environ.update(rendering_env())
+    problem = offscreen_gl_problem()
+    if problem is None:
+        return
+    if os.environ.get("COOP_REQUIRE_GL") == "1":
+        pytest.fail(f"COOP_REQUIRE_GL=1 but {problem}")
+    pytest.skip(problem)

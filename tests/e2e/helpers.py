@@ -11,7 +11,7 @@ from learner.metrics import read_metrics
 def coop(*args: str, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
     """Run the real `coop` command line as a subprocess."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=timeout, env=env)
+    proc = subprocess.run([sys.executable, "-m", "coop", *args], capture_output=True, text=True, timeout=timeout, env=env)
     if check and proc.returncode != 0:
         raise AssertionError(f"coop {' '.join(args)} exited {proc.returncode}\nstdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-3000:]}")
     return proc

@@ -15,7 +15,7 @@ def test_three_terminals(tmp_path):
     run_dir = tmp_path / "run"
     common = ["--run-id", "byhand", "--env", "FetchReach-v4", "--run-dir", str(run_dir)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-    cli = [sys.executable, "-m", "common.cli"]
+    cli = [sys.executable, "-m", "coop"]
     # the learner and the actor start first: they wait for the replay server
     learner = subprocess.Popen(cli + ["learner", *common, "--connect", ep, "--total-env-steps", "1500", "--eval-every",
                                       "1000", "--eval-episodes", "5"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)

@@ -11,7 +11,7 @@ import pytest
 
 pytestmark = pytest.mark.timeout(300)
 
-COOP = [sys.executable, "-m", "common.cli"]
+COOP = [sys.executable, "-m", "coop"]
 
 
 def _coop(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
@@ -59,7 +59,7 @@ def test_eval_checkpoint_prints_json_last(run_dir):
     assert -50.0 <= out["mean_return"] <= 0.0
 
 
-def test_eval_video_has_one_frame_per_step_plus_reset(run_dir, tmp_path):
+def test_eval_video_has_one_frame_per_step_plus_reset(run_dir, tmp_path, offscreen_gl):
     import imageio.v2 as imageio
 
     video = tmp_path / "reach.mp4"
@@ -94,7 +94,7 @@ def test_eval_video_has_one_frame_per_step_plus_reset(run_dir, tmp_path):
 
 
 def test_random_baseline_json_feeds_the_plot(run_dir):
-    from common.plot_cmd import plot_runs
+    from coop.plot_cmd import plot_runs
 
     out = _last_json(_coop("eval", "--random", "--run-dir", str(run_dir), "--episodes", "5", "--out-json"))
     assert out["policy"] == "random" and out["episodes"] == 5 and out["env"] == "FetchReach-v4"
@@ -116,3 +116,30 @@ def test_eval_errors_name_the_problem(tmp_path):
     assert proc.returncode == 1 and "checkpoint" in proc.stderr
     proc = _coop("eval", "--random")
     assert proc.returncode == 1 and "env" in proc.stderr
+
+
+def test_eval_frames_without_gl_is_one_line_not_a_traceback(tmp_path):
+    """No usable off-screen GL backend (here: an invalid MUJOCO_GL, as a machine without the library gets an unusable
+    one): `coop eval --frames` exits 1 with one line that says what is missing and how to fix it."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "no-such-backend"}
+    env.pop("PYOPENGL_PLATFORM", None)
+    proc = subprocess.run(
+        [*COOP, "eval", "--random", "--env", "FetchReach-v4", "--episodes", "1", "--frames", str(tmp_path / "f.png")],
+        capture_output=True, text=True, timeout=120, env=env,
+    )
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith("coop eval: error: off-screen rendering: MUJOCO_GL=no-such-backend cannot make a GL")
+    assert "MUJOCO_GL to egl, osmesa or glfw" in lines[0]
+    assert not (tmp_path / "f.png").exists()
+
+
+def test_eval_camera_is_checked(tmp_path, offscreen_gl):
+    proc = _coop("eval", "--random", "--env", "FetchReach-v4", "--episodes", "1", "--horizon", "2",
+                 "--frames", str(tmp_path / "f.png"), "--camera", "no-such-camera")
+    assert proc.returncode == 1 and "camera: 'no-such-camera' is not a camera of FetchReach-v4" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    out = _last_json(_coop("eval", "--random", "--env", "FetchReach-v4", "--episodes", "1", "--horizon", "2",
+                           "--frames", str(tmp_path / "g.png"), "--camera", "external_camera_0"))
+    assert out["episodes"] == 1 and (tmp_path / "g.png").exists()

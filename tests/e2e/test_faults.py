@@ -14,7 +14,7 @@ from tests.e2e.helpers import processes_mentioning
 
 
 def _start_train(run_dir, *extra):
-    argv = [sys.executable, "-m", "common.cli", "train", "--env", "FetchReach-v4", "--total-env-steps", "10000000",
+    argv = [sys.executable, "-m", "coop", "train", "--env", "FetchReach-v4", "--total-env-steps", "10000000",
             "--eval-every", "100000", "--run-dir", str(run_dir), "--log-every-s", "1", *extra]
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -51,7 +51,7 @@ def test_killed_actor_is_reported_and_the_run_finishes(tmp_path):
     from tests.e2e.helpers import final_row
 
     run_dir = tmp_path / "run"
-    argv = [sys.executable, "-m", "common.cli", "train", "--env", "FetchReach-v4", "--actors", "2", "--total-env-steps",
+    argv = [sys.executable, "-m", "coop", "train", "--env", "FetchReach-v4", "--actors", "2", "--total-env-steps",
             "3000", "--eval-every", "1000", "--eval-episodes", "5", "--run-dir", str(run_dir), "--log-every-s", "1"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))

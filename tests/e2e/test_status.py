@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from common.progress import is_progress, parse_progress_line
+from coop.progress import is_progress, parse_progress_line
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(300)
 
-COOP = [sys.executable, "-m", "common.cli"]
+COOP = [sys.executable, "-m", "coop"]
 
 
 def _children(pid: int) -> list[int]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes.util
 import os
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.envs import env_spec, make_env, reward_fn
-from common.robosuite_envs import DEFAULT_HORIZON, DISTANCE_THRESHOLD, LIFT_START_HEIGHT, make_robosuite_env
+from common.envs.robosuite import DEFAULT_HORIZON, DISTANCE_THRESHOLD, LIFT_START_HEIGHT, make_robosuite_env
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -299,7 +298,7 @@ def test_gymnasium_check_env(name, request):
 
 
 _RENDER = """
-from common.robosuite_envs import make_robosuite_env
+from common.envs.robosuite import make_robosuite_env
 env = make_robosuite_env("Lift", render_mode="rgb_array", render_width=96, render_height=64)
 env.reset(seed=0)
 frame = env.render()
@@ -308,10 +307,25 @@ print("FRAME_OK")
 """
 
 
-@pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libOSMesa not installed")
-def test_rgb_array_render_offscreen():
-    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"}
+def test_rgb_array_render_offscreen(offscreen_gl):
+    env = dict(os.environ)
     out = subprocess.run(
         [sys.executable, "-c", _RENDER], cwd=REPO, env=env, capture_output=True, text=True, timeout=300
     )
     assert "FRAME_OK" in out.stdout, out.stderr[-2000:]
+
+
+_IMPORT = """
+import logging
+from common.envs import make_env
+make_env("robosuite:Lift").close()
+logging.getLogger("robosuite_logs").warning("a real robosuite warning")
+"""
+
+
+def test_robosuite_import_notices_are_dropped_real_warnings_kept():
+    out = subprocess.run([sys.executable, "-c", _IMPORT], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for notice in ("robosuite_models", "mink-based", "private macro file", "AdroitHand"):
+        assert notice not in out.stderr, out.stderr
+    assert "a real robosuite warning" in out.stderr

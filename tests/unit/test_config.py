@@ -4,8 +4,8 @@ import argparse
 
 import pytest
 
-from common.cli import build_parser, main
 from common.config import ConfigError, add_config_args, resolve, to_toml
+from coop.cli import build_parser, main
 
 
 def _parse(argv, sections=("run", "learner", "zenoh")):
@@ -77,8 +77,8 @@ def test_deploy_configs_resolve():
     """Every example config in deploy/ is valid for `coop train` (unknown keys or bad values would name the field)."""
     from pathlib import Path
 
-    from common.cli import COMPONENT_SECTIONS
     from common.config import load_toml
+    from coop.cli import COMPONENT_SECTIONS
 
     paths = sorted((Path(__file__).resolve().parents[2] / "deploy").glob("*.toml"))
     assert paths

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from common.plot_cmd import plot_runs
+from coop.plot_cmd import plot_runs
 from learner.metrics import METRICS_COLUMNS
 
 
@@ -74,7 +74,7 @@ def test_time_axis_in_minutes_for_long_runs(tmp_path):
 def test_cli_writes_png_of_the_fixed_pixel_size(tmp_path):
     import matplotlib.image as mpimg
 
-    from common.cli import main
+    from coop.cli import main
 
     a = _run_dir(tmp_path, "a", [(1000, 0.1), (2000, 0.6)])
     b = _run_dir(tmp_path, "b", [(1000, 0.2), (2000, 0.3)])
@@ -89,7 +89,7 @@ def test_cli_writes_png_of_the_fixed_pixel_size(tmp_path):
 
 
 def test_errors_name_the_problem(tmp_path, capsys):
-    from common.cli import main
+    from coop.cli import main
 
     a = _run_dir(tmp_path, "a", [(1000, 0.1)])
     with pytest.raises(ValueError, match="labels"):
@@ -104,7 +104,7 @@ def test_flags_from_a_config_file(tmp_path):
     """Like every subcommand, `coop plot --config FILE` takes its flags from TOML; command-line flags win."""
     import matplotlib.image as mpimg
 
-    from common.cli import main
+    from coop.cli import main
 
     a = _run_dir(tmp_path, "a", [(1000, 0.1), (2000, 0.6)])
     cfg = tmp_path / "plot.toml"

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from common.progress import (
+from coop.progress import (
     OutputFollower,
     PlainProgress,
     ProgressState,

@@ -47,9 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_tool_parsers(sub) -> None:
-    from common import tools
+    from coop import eval_cmd, plot_cmd, status_cmd
+    from coop.tool_flags import register_tool
 
-    tools.add_parsers(sub)
+    for module in (eval_cmd, status_cmd, plot_cmd):
+        register_tool(sub, module)
 
 
 def _resolve(args: argparse.Namespace) -> dict:
@@ -70,25 +72,25 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handlers(stop)
     try:
         if args.command == "train":
-            from common.launcher import train
+            from coop.launcher import train
 
             return train(cfgs, stop)
         run_id = cfgs["run"].run_id or "default" if "run" in cfgs else "default"
         if args.command == "replay":
-            from common.components import run_replay
+            from coop.components import run_replay
 
             run_replay(cfgs, run_id, stop)
         elif args.command == "learner":
-            from common.components import run_learner
+            from coop.components import run_learner
 
             run_dir = Path(cfgs["run"].run_dir or os.path.join("runs", run_id))
             run_learner(cfgs, run_id, run_dir, stop, with_replay=args.with_replay)
         elif args.command == "actor":
-            from common.components import run_actor
+            from coop.components import run_actor
 
             run_actor(cfgs, run_id, stop)
         elif args.command == "router":
-            from common.components import run_router
+            from coop.components import run_router
 
             run_router(cfgs, stop)
         return 0

@@ -1,10 +1,10 @@
-"""The researcher's tools: `coop eval`, `coop status`, `coop plot` (registered into the `coop` parser).
+"""Flags of the researcher's tools (`coop eval`, `coop status`, `coop plot`, ...) and the run directory they read.
 
-Each tool lives in its own module (`common.eval_cmd`, `common.status_cmd`, `common.plot_cmd`) with an
-`add_parser(sub)` that defines its flags and a `run(args) -> int`. Those modules import their heavy dependencies
-(torch, zenoh, matplotlib, simulators) inside `run`, so building the `coop` parser stays fast for every subcommand.
-Like every subcommand, each tool takes `--config FILE`: a TOML file with any of its flags (flat, or under a table
-named after the tool), which flags given on the command line override.
+Each tool lives in its own module (`coop.eval_cmd`, `coop.status_cmd`, `coop.plot_cmd`) with an `add_parser(sub)`
+that defines its flags and a `run(args) -> int`; `coop.cli` registers them through `register_tool`. Those modules
+import their heavy dependencies (torch, zenoh, matplotlib, simulators) inside `run`, so building the `coop` parser
+stays fast for every subcommand. Like every subcommand, each tool takes `--config FILE`: a TOML file with any of its
+flags (flat, or under a table named after the tool), which flags given on the command line override.
 """
 
 from __future__ import annotations
@@ -14,15 +14,12 @@ import os
 import sys
 
 
-def add_parsers(sub) -> None:
-    """Register the tool subcommands; each sets `func` to a callable taking the parsed args."""
-    from common import eval_cmd, plot_cmd, status_cmd
-
-    for module in (eval_cmd, status_cmd, plot_cmd):
-        parser = module.add_parser(sub)
-        parser.add_argument("--config", help="TOML file with any of the flags above (flags override it).")
-        _mark_defaults(parser)
-        parser.set_defaults(func=_with_config(parser, module.run))
+def register_tool(sub, module) -> None:
+    """Add `module`'s subcommand (its `add_parser(sub)`) with `--config FILE`; its `func` runs `module.run`."""
+    parser = module.add_parser(sub)
+    parser.add_argument("--config", help="TOML file with any of the flags above (flags override it).")
+    _mark_defaults(parser)
+    parser.set_defaults(func=_with_config(parser, module.run))
 
 
 class _Default:

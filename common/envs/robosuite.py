@@ -20,7 +20,6 @@ robosuite's `_check_success()` is reported as ``info["robosuite_success"]``. See
 from __future__ import annotations
 
 import copy
-import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,9 +29,16 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec as GymEnvSpec
 
+from common.envs.quiet import quiet_robosuite_import
+from common.envs.robosuite_setup import (
+    adjust_lift_start,
+    adjust_two_arm_start,
+    controller_configs,
+    scripted_grasp,
+    task_class,
+)
+
 TASKS = ("Lift", "TwoArmLift")
-CONTROLLERS = ("osc_position", "osc_pose")
-ACTION_FRAMES = ("world", "base")
 DEFAULT_HORIZON = {"Lift": 100, "TwoArmLift": 100}
 DEFAULT_ROBOTS = {"Lift": ["Panda"], "TwoArmLift": ["Panda", "Panda"]}
 DISTANCE_THRESHOLD = 0.05
@@ -43,7 +49,7 @@ TWOARM_LIFT_HEIGHT = (0.15, 0.25)
 TWOARM_POT_YAW_RANGE = np.pi / 6
 TWOARM_WRIST_OFFSET = np.pi / 2
 LIFT_START_HEIGHT = 0.08
-RENDER_DEFAULTS = {"render_camera": "frontview", "render_width": 256, "render_height": 256}
+RENDER_DEFAULTS = {"render_camera": "tableview", "render_width": 256, "render_height": 256}
 
 
 @dataclass(frozen=True)
@@ -70,124 +76,6 @@ class TaskConfig:
     grasp_start_prob: float = 0.0
 
 
-def controller_configs(controller: str, robots: list[str], action_frame: str = "world") -> list[dict]:
-    """robosuite 1.5 composite (BASIC) controller configs, one per robot: the robot's default composite config with
-    every arm driven by the `controller` part controller (OSC_POSITION: 3-D delta position, OSC_POSE: 6-D delta pose)
-    plus a 1-D GRIP gripper. `action_frame`: "world" (deltas in world axes, like Fetch; default here) or "base"
-    (each robot's base frame, robosuite's default)."""
-    from robosuite.controllers import load_part_controller_config
-    from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
-    from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
-
-    name = controller.lower()
-    if name not in CONTROLLERS:
-        raise ValueError(f"controller: unknown {controller!r} (known: {', '.join(CONTROLLERS)})")
-    if action_frame not in ACTION_FRAMES:
-        raise ValueError(f"action_frame: unknown {action_frame!r} (known: {', '.join(ACTION_FRAMES)})")
-    part = load_part_controller_config(default_controller=name.upper())
-    part["input_ref_frame"] = action_frame
-    configs = []
-    logger = logging.getLogger("robosuite_logs")
-    level = logger.level
-    logger.setLevel(max(level, logging.WARNING))  # robosuite logs every config file it loads at INFO
-    try:
-        for robot in robots:
-            if robot not in REGISTERED_ROBOTS:
-                raise ValueError(f"robots: unknown robot {robot!r}")
-            arms = REGISTERED_ROBOTS[robot].arms
-            configs.append(refactor_composite_controller_config(copy.deepcopy(part), robot, arms))
-    finally:
-        logger.setLevel(level)
-    return configs
-
-
-def _goal_site_class(base: type, n_sites: int) -> type:
-    """A subclass of a robosuite task whose model has `n_sites` visual-only goal markers (mocap bodies holding one
-    sphere site each: no geoms, no joints, so no effect on the physics)."""
-    from robosuite.utils.mjcf_utils import new_body, new_site
-
-    def _load_model(self) -> None:
-        base._load_model(self)
-        for i in range(n_sites):
-            body = new_body(name=f"coop_goal{i}", mocap="true")
-            body.append(new_site(name=f"coop_goal{i}_site", rgba=(0.1, 0.9, 0.1, 0.5), size=(0.02,), type="sphere"))
-            self.model.worldbody.append(body)
-
-    return type(f"CoopGoal{base.__name__}", (base,), {"_load_model": _load_model})
-
-
-_TASK_CLASSES: dict[str, type] = {}
-
-
-def _adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
-    """Apply `TaskConfig.pot_yaw_range` and `wrist_offset` (takes effect from the next reset)."""
-    rs_env.placement_initializer.rotation = (np.pi - config.pot_yaw_range, np.pi + config.pot_yaw_range)
-    for robot in rs_env.robots:
-        qpos = np.array(robot.init_qpos, dtype=np.float64)
-        ends = [len(qpos) - 1] if len(robot.arms) == 1 else [robot._joint_split_idx - 1, len(qpos) - 1]
-        qpos[ends] += config.wrist_offset
-        robot.init_qpos = qpos
-
-
-def _drive_grip_site(env: RobosuiteGoalEnv, target, tol: float, gain: float, max_steps: int) -> tuple[int, bool]:
-    """Step arm 0's position controller (gripper open) towards `target()` (re-read every step) until its grip site is
-    within `tol`; a step moves by clip((target - site) / gain, -1, 1). Returns (control steps taken, reached)."""
-    rs, site, sl = env.robosuite_env, env._arm_refs[0]["site"], env.action_slices[0]
-    action = np.zeros(env.action_space.shape[0])
-    action[sl.stop - 1] = -1.0  # open
-    for steps in range(max_steps):
-        err = target() - env._d.site_xpos[site]
-        if np.linalg.norm(err) <= tol:
-            return steps, True
-        action[sl.start : sl.start + 3] = np.clip(err / gain, -1.0, 1.0)
-        rs.step(action[env._rs_order])
-    return max_steps, False
-
-
-def _adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> None:
-    """Move the arm's start pose (robot.init_qpos) so that the grip site starts `height` above the table centre.
-
-    Drives the hand there once with the env's own position controller (gripper open, no initialisation noise) and keeps
-    the joint angles it ends at; every later reset starts from them, with robosuite's usual joint noise. Deterministic.
-    """
-    rs = env.robosuite_env
-    robot, ref = env._arms[0][0], env._arm_refs[0]
-    noise = robot.initialization_noise
-    robot.initialization_noise = {**noise, "magnitude": 0.0}
-    try:
-        rs.reset()
-        target = np.array(rs.table_offset, dtype=np.float64) + np.array([0.0, 0.0, height])
-        _drive_grip_site(env, lambda: target, tol=0.002, gain=0.05, max_steps=max_steps)
-        robot.init_qpos = np.array(env._d.qpos[ref["qpos"]], dtype=np.float64)
-    finally:
-        robot.initialization_noise = noise
-
-
-def _scripted_grasp(env: RobosuiteGoalEnv, max_steps: int = 40, close_steps: int = 6) -> bool:
-    """Drive arm 0's grip site onto the cube (gripper open), then close the gripper for `close_steps` control steps,
-    all within `max_steps`. Returns whether it reached the cube and closed on it in time."""
-    approach, reached = _drive_grip_site(env, lambda: env._d.xpos[env._body_id], tol=0.008, gain=0.04, max_steps=max_steps)
-    left = max_steps - approach
-    if reached:
-        sl = env.action_slices[0]
-        action = np.zeros(env.action_space.shape[0])
-        action[sl.stop - 1] = 1.0  # close, arm still
-        for _ in range(min(close_steps, left)):
-            env.robosuite_env.step(action[env._rs_order])
-    env.robosuite_env.sim.forward()
-    return reached and left > close_steps
-
-
-def _task_class(task: str) -> type:
-    if task not in _TASK_CLASSES:
-        from robosuite.environments.manipulation.lift import Lift
-        from robosuite.environments.manipulation.two_arm_lift import TwoArmLift
-
-        base = {"Lift": Lift, "TwoArmLift": TwoArmLift}[task]
-        _TASK_CLASSES[task] = _goal_site_class(base, 1 if task == "Lift" else 2)
-    return _TASK_CLASSES[task]
-
-
 class RobosuiteGoalEnv(gym.Env):
     """A robosuite Lift / TwoArmLift task as a goal environment. Build it with `make_robosuite_env`.
 
@@ -207,7 +95,7 @@ class RobosuiteGoalEnv(gym.Env):
         held_arms: tuple[int, ...] = (),
         config: TaskConfig | None = None,
         render_mode: str | None = None,
-        render_camera: str = "frontview",
+        render_camera: str = RENDER_DEFAULTS["render_camera"],
         render_width: int = 256,
         render_height: int = 256,
         seed: int | None = None,
@@ -221,6 +109,11 @@ class RobosuiteGoalEnv(gym.Env):
         self.distance_threshold = float(self.config.distance_threshold)
         self.render_mode = render_mode
         self._render_args = (render_camera, int(render_width), int(render_height))
+        if render_mode is not None:
+            model = rs_env.sim.model
+            cameras = [model.camera_id2name(i) for i in range(model.ncam)]
+            if render_camera not in cameras:
+                raise ValueError(f"camera: {render_camera!r} is not a camera of {task} (cameras: {', '.join(cameras)})")
         self.metadata = {**self.metadata, "render_fps": int(rs_env.control_freq)}
         self._m = rs_env.sim.model._model
         self._d = rs_env.sim.data._data
@@ -421,7 +314,7 @@ class RobosuiteGoalEnv(gym.Env):
         env.reset()
         p = self.config.grasp_start_prob
         if p > 0.0 and self.np_random.uniform() < p:
-            _scripted_grasp(self)
+            scripted_grasp(self)
         self._t = 0
         self._needs_reset = False
         self._goal = self._sample_goal(self._achieved_goal())
@@ -486,7 +379,8 @@ def make_robosuite_env(
     """
     if task not in TASKS:
         raise ValueError(f"robosuite: unknown task {task!r} (known: {', '.join(TASKS)})")
-    import robosuite  # noqa: F401  (import here: robosuite logs warnings and picks a GL backend at import)
+    quiet_robosuite_import()
+    import robosuite  # noqa: F401  (import here: robosuite logs notices and picks a GL backend at import)
 
     robots = list(robots) if robots else list(DEFAULT_ROBOTS[task])
     horizon = int(horizon) if horizon else DEFAULT_HORIZON[task]
@@ -520,13 +414,13 @@ def make_robosuite_env(
         seed=seed,
     )
     kwargs.update(extra)
-    rs_env = _task_class(task)(**kwargs)
+    rs_env = task_class(task)(**kwargs)
     if not 0.0 <= config.grasp_start_prob <= 1.0:
         raise ValueError(f"grasp_start_prob: must be in [0, 1], got {config.grasp_start_prob}")
     if task != "Lift" and config.grasp_start_prob > 0.0:
         raise ValueError(f"grasp_start_prob: only robosuite:Lift starts episodes grasped, not {task}")
     if task == "TwoArmLift":
-        _adjust_two_arm_start(rs_env, config)
+        adjust_two_arm_start(rs_env, config)
     env = RobosuiteGoalEnv(
         task,
         rs_env,
@@ -538,10 +432,10 @@ def make_robosuite_env(
         **render,
     )
     if task == "Lift" and config.lift_start_height is not None:
-        _adjust_lift_start(env, float(config.lift_start_height))
+        adjust_lift_start(env, float(config.lift_start_height))
     env.spec = GymEnvSpec(
         id=f"robosuite:{task}",
-        entry_point="common.robosuite_envs:make_robosuite_env",
+        entry_point="common.envs.robosuite:make_robosuite_env",
         max_episode_steps=horizon,
         kwargs=spec_kwargs,
     )

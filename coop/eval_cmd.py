@@ -21,6 +21,11 @@ import os
 import time
 from pathlib import Path
 
+
+class RenderingUnavailable(RuntimeError):
+    """--video/--frames on a machine where MuJoCo cannot make an off-screen GL context (the message says why)."""
+
+
 HELP = "Evaluate a checkpoint (or a random policy) for N deterministic episodes; optionally write an mp4."
 
 
@@ -35,6 +40,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=0, help="Episode length override in steps (0: the env's default).")
     p.add_argument("--random", action="store_true", help="Uniformly random actions instead of a policy (baseline).")
     p.add_argument("--video", metavar="FILE.mp4", help="Render off-screen and write every episode to this mp4.")
+    p.add_argument(
+        "--camera",
+        help="Model camera to film from (robosuite: tableview (default), frontview, agentview, sideview, birdview, ...; "
+        "Fetch: default gymnasium's free camera, or head_camera_rgb, external_camera_0, ...).",
+    )
     p.add_argument("--fps", type=float, default=0.0, help="Video frame rate (default: the env's render_fps).")
     p.add_argument("--frames", metavar="FILE.png",
                    help="Render off-screen and write a strip of 5 evenly spaced frames of the first episode (gallery).")
@@ -48,13 +58,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "RUN_DIR/eval.json otherwise).",
     )
     return p
-
-
-def default_gl_backend() -> str:
-    """MuJoCo's off-screen backend: EGL where an NVIDIA GPU is visible, software OSMesa otherwise."""
-    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
-    has_gpu = os.path.exists("/dev/nvidiactl") and visible not in ("", "-1")
-    return "egl" if has_gpu else "osmesa"
 
 
 def _checkpoint_path(args: argparse.Namespace) -> Path | None:
@@ -72,7 +75,7 @@ def _checkpoint_path(args: argparse.Namespace) -> Path | None:
 def _env_from_run_dir(run_dir: str | None) -> tuple[str | None, dict]:
     if not run_dir:
         return None, {}
-    from common.tools import read_run_config
+    from coop.tool_flags import read_run_config
 
     env_cfg = read_run_config(run_dir)["env"]
     return env_cfg.env, env_cfg.env_options()
@@ -103,8 +106,13 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"episodes: must be >= 1, got {args.episodes}")
     render = bool(args.video or args.frames)
     if render:
+        from common.envs.rendering import offscreen_gl_problem, rendering_env
+
         # MuJoCo picks its GL backend at import time, so this must precede any simulator import.
-        os.environ.setdefault("MUJOCO_GL", default_gl_backend())
+        os.environ.update(rendering_env())
+        problem = offscreen_gl_problem()
+        if problem is not None:
+            raise RenderingUnavailable(problem)
 
     ckpt = None if args.random else _checkpoint_path(args)
     if not args.random and ckpt is None:
@@ -133,6 +141,10 @@ def run(args: argparse.Namespace) -> int:
         options["horizon"] = args.horizon
     if render:
         options["render_mode"] = "rgb_array"
+        if args.camera:
+            options["render_camera"] = args.camera
+    elif args.camera:
+        raise ValueError("camera: only with --video or --frames")
 
     from common.envs import env_spec, make_env
     from common.evaluation import EvalResult, run_episodes

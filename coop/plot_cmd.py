@@ -58,7 +58,7 @@ def read_random_baseline(run_dir: str | Path) -> float | None:
 
 def _run_env(run_dir: Path) -> str | None:
     try:
-        from common.tools import read_run_config
+        from coop.tool_flags import read_run_config
 
         return read_run_config(str(run_dir))["env"].env
     except (FileNotFoundError, ValueError):

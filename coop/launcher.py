@@ -6,7 +6,7 @@ Control message at the end of the budget), then gives the others a bounded grace
 Ctrl-C or SIGTERM to the launcher stops every child the same way. No process is left behind. An actor that dies is
 reported and the run goes on with the others; losing the replay server or the last actor ends the run with an error.
 
-The learner's stdout and stderr come back through pipes into `common.progress` (a live bar on a terminal, the
+The learner's stdout and stderr come back through pipes into `coop.progress` (a live bar on a terminal, the
 learner's lines unchanged otherwise) and into logs/learner.log; the other children write to their own log files.
 The hub endpoint is written to RUN_DIR/endpoint.txt so that `coop status --run-dir RUN_DIR` can join the run.
 """
@@ -22,10 +22,10 @@ import threading
 import time
 from pathlib import Path
 
-from common.components import write_run_config
-from common.progress import OutputFollower, ProgressView, make_view
 from common.threads import one_blas_thread
 from common.transport import free_tcp_port
+from coop.components import write_run_config
+from coop.progress import OutputFollower, ProgressView, make_view
 
 GRACE_S = 15.0
 
@@ -108,7 +108,7 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     (run_dir / "endpoint.txt").write_text(hub + "\n")
     (run_dir / "logs").mkdir(exist_ok=True)
     cfg_path = str(run_dir / "config.toml")
-    base = [sys.executable, "-m", "common.cli"]
+    base = [sys.executable, "-m", "coop"]
     common_flags = ["--config", cfg_path, "--run-id", run_id, "--run-dir", str(run_dir)]
     n_actors = 1 if run.two_process else run.actors
     mode = "two-process" if run.two_process else f"{n_actors} actor(s)"
