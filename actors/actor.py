@@ -7,7 +7,8 @@ Call loop::
     while not stopped:
         wait while the replay server's rate limiter asks actors to hold back
         reset the M environments; step them T times in lockstep with explore(pi(o, g)) -- the newest weights are
-        picked up between steps as they arrive (a reference swap, never a wait)
+        picked up between steps as they arrive (a reference swap, never a wait); the action stored is the one each
+        env executes (`executed_action_fn`: clipped, held arms zeroed)
         put the M episodes (one `Episodes` message) on the episodes key
 """
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -35,6 +37,17 @@ from common.messages import (
 )
 from common.policy import EpisodeNoise, NumpyPolicy
 from common.transport import via_shared_memory
+
+
+def executed_action_fn(env) -> Callable[[np.ndarray], np.ndarray]:
+    """The function that maps an action to the one `env.step` executes, for storing in replay: the env's own
+    `executed_action` where it has one (robosuite: clipped to [-1, 1], held arms' slices zeroed), else a clip to the
+    action space's bounds (what Fetch does inside `step`)."""
+    own = getattr(env.unwrapped, "executed_action", None)
+    if callable(own):
+        return own
+    low, high = env.action_space.low, env.action_space.high
+    return lambda action: np.clip(action, low, high)
 
 
 class WeightsSlot:
@@ -81,6 +94,7 @@ class ActorProcess:
         if self.cfg.grasp_start_prob > 0.0:  # training episodes only (checked against the env by config.resolve)
             opts["grasp_start_prob"] = self.cfg.grasp_start_prob
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
+        self._executed = [executed_action_fn(env) for env in self.envs]
         self.spec = env_spec(self.envs[0])
         self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])
         self.weights = WeightsSlot(self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim)
@@ -165,9 +179,9 @@ class ActorProcess:
         for t in range(t_max):
             self._refresh_policy()
             a = self.act(obs[:, t], cur_g, noise, t)
-            acts[:, t] = a
             g[:, t] = cur_g
             for i, env in enumerate(self.envs):
+                acts[i, t] = self._executed[i](a[i])  # what the env will execute: clipped, held arms zeroed
                 ob, r, _term, _trunc, infos[i] = env.step(a[i])
                 obs[i, t + 1], ag[i, t + 1] = ob["observation"], ob["achieved_goal"]
                 cur_g[i] = ob["desired_goal"]

@@ -59,6 +59,24 @@ class EnvConfig:
     controller: str = _f("", "robosuite: 'osc_position' (default, 4-D per arm like Fetch) or 'osc_pose'.")
     control_freq: int = _f(0, "robosuite: control frequency in Hz (0 = task default).")
     horizon: int = _f(0, "Episode length in steps (0 = task default).")
+    held_arms: str = _f(
+        "",
+        "robosuite: comma-separated arm indices held still (their action slices zeroed; the actions stored are the "
+        "executed ones), e.g. '1' for TwoArmLift with arm 0 alone; empty = none.",
+    )
+
+    def held_arm_indices(self) -> tuple[int, ...]:
+        """`held_arms` parsed: the arm indices, in the order given. ConfigError naming the field if malformed."""
+        parts = [p.strip() for p in self.held_arms.split(",")] if self.held_arms.strip() else []
+        try:
+            arms = tuple(int(p) for p in parts)
+        except ValueError:
+            raise ConfigError(f"held_arms: expected comma-separated arm indices, got {self.held_arms!r}") from None
+        if any(a < 0 for a in arms):
+            raise ConfigError(f"held_arms: arm indices must be >= 0, got {self.held_arms!r}")
+        if len(set(arms)) != len(arms):
+            raise ConfigError(f"held_arms: an arm is listed twice in {self.held_arms!r}")
+        return arms
 
     def env_options(self) -> dict[str, Any]:
         """The non-default options, as keyword arguments for `make_env`."""
@@ -71,6 +89,9 @@ class EnvConfig:
             opts["control_freq"] = self.control_freq
         if self.horizon:
             opts["horizon"] = self.horizon
+        held = self.held_arm_indices()
+        if held:
+            opts["held_arms"] = held
         return opts
 
     def validate(self) -> None:
@@ -78,6 +99,8 @@ class EnvConfig:
             raise ConfigError("env: must name an environment")
         if self.horizon < 0 or self.control_freq < 0:
             raise ConfigError("horizon/control_freq: must be >= 0")
+        if self.held_arm_indices() and not self.env.startswith("robosuite:"):
+            raise ConfigError(f"held_arms: only robosuite environments hold arms still, not {self.env}")
 
 
 @dataclass
@@ -118,8 +141,9 @@ class ActorConfig:
     stats_every_s: float = _f(1.0, "Seconds between actor stats messages.")
     grasp_start_prob: float = _f(
         0.0,
-        "robosuite:Lift: probability that a training episode starts with the cube grasped (the HER paper's trick for "
-        "pick-and-place); evaluation episodes never do.",
+        "robosuite:Lift / robosuite:TwoArmLift: probability that a training episode starts grasped (Lift: the cube "
+        "between the fingers; TwoArmLift: both grippers closed on their handles, held arms excepted): the HER paper's "
+        "trick for pick-and-place. Evaluation episodes never do.",
     )
 
     def validate(self) -> None:
@@ -299,11 +323,16 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
     return out
 
 
+GRASP_START_ENVS = ("robosuite:Lift", "robosuite:TwoArmLift")  # envs with a scripted grasped start
+
+
 def _validate_across(cfgs: dict[str, Any]) -> None:
     """Checks that need two sections."""
     actor, env = cfgs.get("actor"), cfgs.get("env")
-    if actor is not None and env is not None and actor.grasp_start_prob > 0.0 and env.env != "robosuite:Lift":
-        raise ConfigError(f"grasp_start_prob: only robosuite:Lift starts episodes grasped, not {env.env}")
+    if actor is not None and env is not None and actor.grasp_start_prob > 0.0 and env.env not in GRASP_START_ENVS:
+        raise ConfigError(
+            f"grasp_start_prob: only {' and '.join(GRASP_START_ENVS)} start episodes grasped, not {env.env}"
+        )
 
 
 def _coerce(name: str, value: Any, kind: type) -> Any:

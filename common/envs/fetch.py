@@ -21,7 +21,7 @@ def make_fetch_env(env_id: str, **options: Any):
 
     gym.register_envs(gymnasium_robotics)
     horizon = options.pop("horizon", None)
-    for unsupported in ("robots", "controller", "control_freq"):
+    for unsupported in ("robots", "controller", "control_freq", "held_arms"):
         if unsupported in options:
             raise ValueError(f"{unsupported}: not an option of {env_id} (robosuite tasks only)")
     kwargs: dict[str, Any] = dict(options)

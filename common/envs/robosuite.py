@@ -11,8 +11,9 @@ Goals (distance threshold 0.05 m, success = strictly closer than the threshold):
   PickAndPlace). Goals closer than the threshold to the initial cube are resampled.
 * TwoArmLift: ``achieved_goal`` = both pot handles' positions (6-D, handle0 then handle1; handle ``i`` is arm ``i``'s).
   ``desired_goal`` = the handles' positions at reset, both raised by the same height drawn from U(0.15, 0.25) m.
-  Success needs *each* handle within the threshold of its target, so a one-armed (tilting) lift never reaches it;
-  success implies the pot was lifted level by about 0.10 m or more (which is also robosuite's own success test).
+  Success needs *each* handle within the threshold of its target and the handles' height difference within
+  `level_tolerance` (0.03 m) of the goal's, i.e. a level lift, so a one-armed (tilting) lift never reaches it;
+  success implies the pot was lifted by about 0.10 m or more (which is also robosuite's own success test).
 
 robosuite's `_check_success()` is reported as ``info["robosuite_success"]``. See docs/robosuite.md.
 """
@@ -31,6 +32,7 @@ from gymnasium.envs.registration import EnvSpec as GymEnvSpec
 
 from common.envs.quiet import quiet_robosuite_import
 from common.envs.robosuite_setup import (
+    adjust_handle_start,
     adjust_lift_start,
     adjust_two_arm_start,
     controller_configs,
@@ -49,6 +51,15 @@ TWOARM_LIFT_HEIGHT = (0.15, 0.25)
 TWOARM_POT_YAW_RANGE = np.pi / 6
 TWOARM_WRIST_OFFSET = np.pi / 2
 LIFT_START_HEIGHT = 0.08
+HANDLE_START_HEIGHT = 0.04
+TWOARM_LEVEL_TOLERANCE = 0.03
+# `scripted_grasp` keywords for grasped starts (docs/robosuite.md). TwoArmLift: both hands to 3 cm above their grasp
+# points (within 4 mm), down onto them (stopping where a fingertip comes to rest on the bar within 2.5 cm), close for
+# 8 control steps; 50 control steps at most (20 on average).
+GRASP_START = {
+    "Lift": {},
+    "TwoArmLift": {"max_steps": 50, "close_steps": 8, "hover": 0.03, "hover_tol": 0.004, "close_within": 0.025},
+}
 RENDER_DEFAULTS = {"render_camera": "tableview", "render_width": 256, "render_height": 256}
 
 
@@ -70,10 +81,36 @@ class TaskConfig:
     # the table top (the cube's top is 0.04 m up), like Fetch's start pose over its object. None keeps robosuite's
     # start (0.18 m above and 0.11 m behind the cube), from which exploration noise never touches the cube.
     lift_start_height: float | None = LIFT_START_HEIGHT
-    # Lift: probability that a reset ends with the cube grasped (a scripted approach-and-close of about 17 control
-    # steps, run before the episode's first step): the HER paper's "start half of the training episodes with the box
-    # already grasped" for pick-and-place. For training envs only; evaluation keeps 0.
+    # TwoArmLift: each hand starts with its grip site this high above its handle's nominal position (pot at the
+    # centre of its placement range, yaw pi), like lift_start_height. None keeps robosuite's start (grip sites about
+    # 0.08 m above and 0.05 m inside the handles' nominal positions).
+    handle_start_height: float | None = HANDLE_START_HEIGHT
+    # TwoArmLift: success also needs the handles' height difference within this of the goal's (the task's goals are
+    # level, so: a level lift). Part of compute_reward, a function of the 6-D (achieved, desired) goal pair.
+    level_tolerance: float = TWOARM_LEVEL_TOLERANCE
+    # Probability that a reset ends grasped (a scripted approach-and-close run before the episode's first step):
+    # Lift: the cube between the closed fingers (about 17 control steps); TwoArmLift: both grippers closed on their
+    # handles, the arms moving together (arms in held_arms are not driven). The HER paper's "start half of the
+    # training episodes with the box already grasped" for pick-and-place. For training envs only; evaluation keeps 0.
     grasp_start_prob: float = 0.0
+
+
+def goal_reward(
+    achieved_goal: Any, desired_goal: Any, distance_threshold: float, level_tolerance: float | None = None
+) -> np.ndarray:
+    """The sparse goal reward, vectorised over leading dims (the goals broadcast): 0.0 where every 3-D block of the
+    achieved goal is strictly within `distance_threshold` of the desired goal's and, with `level_tolerance`, the first
+    two blocks' height difference (z0 - z1) is strictly within `level_tolerance` of the desired goal's; else -1.0.
+    Measuring the tilt against the goal's own keeps "achieved goal == desired goal" a success for every relabelled
+    goal, tilted or not; the task's own goals are level, so for them it is a level test. Returns float32."""
+    ag = np.asarray(achieved_goal, dtype=np.float64)
+    g = np.asarray(desired_goal, dtype=np.float64)
+    diff = (ag - g).reshape(*np.broadcast_shapes(ag.shape, g.shape)[:-1], -1, 3)
+    success = np.all(np.linalg.norm(diff, axis=-1) < distance_threshold, axis=-1)
+    if level_tolerance is not None:
+        tilt = diff[..., 0, 2] - diff[..., 1, 2]  # (ag_z0 - ag_z1) - (g_z0 - g_z1)
+        success &= np.abs(tilt) < level_tolerance
+    return success.astype(np.float32) - np.float32(1.0)
 
 
 class RobosuiteGoalEnv(gym.Env):
@@ -299,12 +336,10 @@ class RobosuiteGoalEnv(gym.Env):
     # ------------------------------------------------------------------------------------------------ gym API
     def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any = None) -> np.ndarray:
         """Sparse reward, vectorised over leading dims: 0.0 where every goal point (3-D block) is strictly within
-        `distance_threshold` of its target, else -1.0. Returns float32 of the batch shape (0-d for one goal)."""
-        ag = np.asarray(achieved_goal, dtype=np.float64)
-        g = np.asarray(desired_goal, dtype=np.float64)
-        diff = (ag - g).reshape(*np.broadcast_shapes(ag.shape, g.shape)[:-1], -1, 3)
-        success = np.all(np.linalg.norm(diff, axis=-1) < self.distance_threshold, axis=-1)
-        return success.astype(np.float32) - np.float32(1.0)
+        `distance_threshold` of its target and, for TwoArmLift, the two handles' height difference is strictly within
+        `level_tolerance` of the goal's; else -1.0. Returns float32 of the batch shape (0-d for one goal)."""
+        level = self.config.level_tolerance if self.task == "TwoArmLift" else None
+        return goal_reward(achieved_goal, desired_goal, self.distance_threshold, level)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -314,7 +349,7 @@ class RobosuiteGoalEnv(gym.Env):
         env.reset()
         p = self.config.grasp_start_prob
         if p > 0.0 and self.np_random.uniform() < p:
-            scripted_grasp(self)
+            scripted_grasp(self, **GRASP_START[self.task])
         self._t = 0
         self._needs_reset = False
         self._goal = self._sample_goal(self._achieved_goal())
@@ -324,11 +359,17 @@ class RobosuiteGoalEnv(gym.Env):
         obs = self._get_obs()
         return obs, self._info(obs)
 
+    def executed_action(self, action: Any) -> np.ndarray:
+        """The action `step(action)` executes: clipped to [-1, 1], the slices of `held_arms` zeroed (a new float64
+        array of the action space's shape; `action` is not modified). What an actor should store as the action."""
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_space.shape), -1.0, 1.0)
+        a[self._held_mask] = 0.0
+        return a
+
     def step(self, action: Any):
         if self._needs_reset:
             raise RuntimeError("step() called before reset()")
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_space.shape), -1.0, 1.0)
-        a[self._held_mask] = 0.0
+        a = self.executed_action(action)
         env = self.robosuite_env
         env.step(a[self._rs_order])
         env.sim.forward()  # lite_physics leaves kinematics one substep stale; refresh positions and velocities
@@ -351,6 +392,21 @@ class RobosuiteGoalEnv(gym.Env):
 
     def close(self) -> None:
         self.robosuite_env.close()
+
+
+def arm_count(task: str, robots: list[str] | None = None) -> int:
+    """How many arms `make_robosuite_env(task, robots=robots)` has (without building it): 1 for Lift, 2 for
+    TwoArmLift with the default robots."""
+    if task not in TASKS:
+        raise ValueError(f"robosuite: unknown task {task!r} (known: {', '.join(TASKS)})")
+    quiet_robosuite_import()
+    from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
+
+    names = list(robots) if robots else list(DEFAULT_ROBOTS[task])
+    unknown = [r for r in names if r not in REGISTERED_ROBOTS]
+    if unknown:
+        raise ValueError(f"robots: unknown robot {unknown[0]!r}")
+    return sum(len(REGISTERED_ROBOTS[r].arms) for r in names)
 
 
 def make_robosuite_env(
@@ -393,9 +449,7 @@ def make_robosuite_env(
     render = {k: extra.pop(k, v) for k, v in RENDER_DEFAULTS.items()}
     action_frame = extra.pop("action_frame", "world")
     configs = controller_configs(controller, robots, action_frame)  # validates robots and controller
-    from robosuite.models.robots.robot_model import REGISTERED_ROBOTS
-
-    n_arms = sum(len(REGISTERED_ROBOTS[r].arms) for r in robots)
+    n_arms = arm_count(task, robots)
     bad = [i for i in held_arms if not 0 <= int(i) < n_arms]
     if bad:
         raise ValueError(f"held_arms: {bad} out of range ({task} with {robots} has {n_arms} arms)")
@@ -417,8 +471,8 @@ def make_robosuite_env(
     rs_env = task_class(task)(**kwargs)
     if not 0.0 <= config.grasp_start_prob <= 1.0:
         raise ValueError(f"grasp_start_prob: must be in [0, 1], got {config.grasp_start_prob}")
-    if task != "Lift" and config.grasp_start_prob > 0.0:
-        raise ValueError(f"grasp_start_prob: only robosuite:Lift starts episodes grasped, not {task}")
+    if config.level_tolerance <= 0.0:
+        raise ValueError(f"level_tolerance: must be > 0, got {config.level_tolerance}")
     if task == "TwoArmLift":
         adjust_two_arm_start(rs_env, config)
     env = RobosuiteGoalEnv(
@@ -433,6 +487,8 @@ def make_robosuite_env(
     )
     if task == "Lift" and config.lift_start_height is not None:
         adjust_lift_start(env, float(config.lift_start_height))
+    if task == "TwoArmLift" and config.handle_start_height is not None:
+        adjust_handle_start(env, float(config.handle_start_height))
     env.spec = GymEnvSpec(
         id=f"robosuite:{task}",
         entry_point="common.envs.robosuite:make_robosuite_env",

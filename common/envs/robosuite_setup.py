@@ -1,5 +1,6 @@
 """How coop-rl sets robosuite tasks up: composite controller configs, the task classes with goal markers, start
-poses and the scripted motions used at reset (the Lift start adjustment and grasped starts).
+poses and the scripted motions used at reset (the Lift and TwoArmLift start adjustments and grasped starts, one or
+several arms driven together).
 
 The functions taking a `RobosuiteGoalEnv` drive its arm through the env's own controller; they are used by
 `make_robosuite_env` and `RobosuiteGoalEnv.reset` (common/envs/robosuite.py).
@@ -7,8 +8,10 @@ The functions taking a `RobosuiteGoalEnv` drive its arm through the env's own co
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
+from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -109,19 +112,68 @@ def adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
         robot.init_qpos = qpos
 
 
-def drive_grip_site(env: RobosuiteGoalEnv, target, tol: float, gain: float, max_steps: int) -> tuple[int, bool]:
-    """Step arm 0's position controller (gripper open) towards `target()` (re-read every step) until its grip site is
-    within `tol`; a step moves by clip((target - site) / gain, -1, 1). Returns (control steps taken, reached)."""
-    rs, site, sl = env.robosuite_env, env._arm_refs[0]["site"], env.action_slices[0]
+def drive_grip_sites(
+    env: RobosuiteGoalEnv,
+    arms: Sequence[int],
+    targets: Callable[[], np.ndarray],
+    tol: float,
+    gain: float,
+    max_steps: int,
+    stall: float = 0.0,
+    grip: float = -1.0,
+) -> tuple[int, bool]:
+    """Step the position controllers of `arms` together (their grip actions `grip`: -1 opens, 0 keeps the fingers
+    where they are; every other arm's action zero)
+    towards `targets()` (one row of 3 per arm, re-read every step) until every one of their grip sites is within
+    `tol` of its target; a step moves arm k by clip((target_k - site_k) / gain, -1, 1). With `stall` > 0 it also
+    stops once every site that is not yet within `tol` moved less than `stall` in the last step (blocked: a finger on
+    a handle bar). Returns (control steps taken, reached within `tol`)."""
+    rs = env.robosuite_env
+    sites = [env._arm_refs[i]["site"] for i in arms]
+    slices = [env.action_slices[i] for i in arms]
     action = np.zeros(env.action_space.shape[0])
-    action[sl.stop - 1] = -1.0  # open
+    for sl in slices:
+        action[sl.stop - 1] = grip
+    last = None
     for steps in range(max_steps):
-        err = target() - env._d.site_xpos[site]
-        if np.linalg.norm(err) <= tol:
+        now = env._d.site_xpos[sites]
+        far = np.linalg.norm(np.reshape(targets(), (len(sites), 3)) - now, axis=-1) > tol
+        if not far.any():
             return steps, True
-        action[sl.start : sl.start + 3] = np.clip(err / gain, -1.0, 1.0)
+        if stall > 0.0 and last is not None and np.all(np.linalg.norm(now - last, axis=-1)[far] < stall):
+            return steps, False
+        last = now.copy()
+        err = np.reshape(targets(), (len(sites), 3)) - now
+        for sl, e in zip(slices, err, strict=True):
+            action[sl.start : sl.start + 3] = np.clip(e / gain, -1.0, 1.0)
         rs.step(action[env._rs_order])
     return max_steps, False
+
+
+@contextlib.contextmanager
+def _without_start_noise(env: RobosuiteGoalEnv) -> Iterator[None]:
+    """Every robot's joint initialisation noise off inside the block (restored on exit)."""
+    robots = list(env.robosuite_env.robots)
+    noises = [robot.initialization_noise for robot in robots]
+    for robot, noise in zip(robots, noises, strict=True):
+        robot.initialization_noise = {**noise, "magnitude": 0.0}
+    try:
+        yield
+    finally:
+        for robot, noise in zip(robots, noises, strict=True):
+            robot.initialization_noise = noise
+
+
+def _keep_start_joints(env: RobosuiteGoalEnv) -> None:
+    """Every arm's current joint angles become its robot's `init_qpos` (a two-arm robot keeps both arms' parts)."""
+    for robot in {id(r): r for r, _ in env._arms}.values():
+        qpos = np.array(robot.init_qpos, dtype=np.float64)
+        for (owner, arm), ref in zip(env._arms, env._arm_refs, strict=True):
+            if owner is robot:
+                part = robot._ref_joints_indexes_dict[arm]
+                index = [robot._ref_joint_indexes.index(j) for j in part]
+                qpos[index] = env._d.qpos[ref["qpos"]]
+        robot.init_qpos = qpos
 
 
 def adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> None:
@@ -131,27 +183,117 @@ def adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80)
     the joint angles it ends at; every later reset starts from them, with robosuite's usual joint noise. Deterministic.
     """
     rs = env.robosuite_env
-    robot, ref = env._arms[0][0], env._arm_refs[0]
-    noise = robot.initialization_noise
-    robot.initialization_noise = {**noise, "magnitude": 0.0}
-    try:
+    with _without_start_noise(env):
         rs.reset()
         target = np.array(rs.table_offset, dtype=np.float64) + np.array([0.0, 0.0, height])
-        drive_grip_site(env, lambda: target, tol=0.002, gain=0.05, max_steps=max_steps)
-        robot.init_qpos = np.array(env._d.qpos[ref["qpos"]], dtype=np.float64)
+        drive_grip_sites(env, (0,), lambda: target, tol=0.002, gain=0.05, max_steps=max_steps)
+        _keep_start_joints(env)
+
+
+def nominal_handle_positions(env: RobosuiteGoalEnv) -> np.ndarray:
+    """TwoArmLift: the handle sites' positions ([2, 3], handle0 then handle1) with the pot at the centre of its
+    placement range at its nominal yaw (pi), read from the simulator after a reset that places it there. Leaves the
+    pot there (the next reset places it as usual)."""
+    sampler = env.robosuite_env.placement_initializer
+    saved = sampler.x_range, sampler.y_range, sampler.rotation
+    sampler.x_range = [float(np.mean(saved[0]))] * 2
+    sampler.y_range = [float(np.mean(saved[1]))] * 2
+    sampler.rotation = float(np.mean(saved[2]))
+    try:
+        env.robosuite_env.reset()
     finally:
-        robot.initialization_noise = noise
+        sampler.x_range, sampler.y_range, sampler.rotation = saved
+    env.robosuite_env.sim.forward()
+    return np.array([env._d.site_xpos[s] for s in env._point_sites], dtype=np.float64)
 
 
-def scripted_grasp(env: RobosuiteGoalEnv, max_steps: int = 40, close_steps: int = 6) -> bool:
-    """Drive arm 0's grip site onto the cube (gripper open), then close the gripper for `close_steps` control steps,
-    all within `max_steps`. Returns whether it reached the cube and closed on it in time."""
-    approach, reached = drive_grip_site(env, lambda: env._d.xpos[env._body_id], tol=0.008, gain=0.04, max_steps=max_steps)
-    left = max_steps - approach
+def adjust_handle_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> np.ndarray:
+    """TwoArmLift: move both arms' start poses (init_qpos) so that each grip site starts `height` above its own
+    handle's nominal position (`nominal_handle_positions`), like `adjust_lift_start`: the hands are driven there
+    together once (position controllers, grippers open, no initialisation noise) and the joint angles they end at are
+    kept; every later reset starts there with robosuite's joint noise. Deterministic. Returns the targets ([2, 3])."""
+    with _without_start_noise(env):
+        targets = nominal_handle_positions(env) + np.array([0.0, 0.0, height])
+        arms = tuple(range(env.n_arms))
+        drive_grip_sites(env, arms, lambda: targets, tol=0.002, gain=0.05, max_steps=max_steps)
+        _keep_start_joints(env)
+    return targets
+
+
+FINGER_REACH = 0.03  # Panda, fingers open: each finger's collision box centre is about this far from the grip site
+
+
+def handle_grasp_point(handle, pot_centre, bar_axis, finger_axis, reach: float = FINGER_REACH) -> np.ndarray:
+    """Where to put the grip site to grasp a pot handle: the handle's site moved along its bar (`bar_axis`) so that
+    the inner finger (the one `reach` along +-`finger_axis` towards `pot_centre`) comes down midway between the
+    handle's two side bars. The fingers close along a fixed axis; with the pot turned by an angle a, the inner finger
+    sits reach * sin(a) off the handle's centre line (1.5 cm at 30 deg) and lands on a side bar. Pure; world frame."""
+    handle = np.asarray(handle, dtype=np.float64)
+    bar = np.asarray(bar_axis, dtype=np.float64)
+    bar = bar / np.linalg.norm(bar)
+    finger = np.asarray(finger_axis, dtype=np.float64)
+    inward = np.asarray(pot_centre, dtype=np.float64) - handle
+    inner = finger if float(finger @ inward) >= 0.0 else -finger  # from the grip site to the inner finger
+    return handle - reach * float(inner @ bar) * bar
+
+
+def grasp_points(env: RobosuiteGoalEnv) -> list[tuple[int, Callable[[], np.ndarray]]]:
+    """(arm, point) pairs that a grasped start closes on: Lift's arm on the cube's centre; TwoArmLift's arm i on
+    handle i (`handle_grasp_point`). Arms in `env.held_arms` are left out (they are not driven)."""
+    d = env._d
+    if env.task == "Lift":
+        pairs = [(0, lambda: d.xpos[env._body_id])]
+    else:
+
+        def handle_point(arm: int, site: int) -> np.ndarray:
+            pot = env._body_id  # the pot's x axis runs along its handles' bars
+            finger = d.site_xmat[env._arm_refs[arm]["site"]].reshape(3, 3)[:, 0]  # Panda: the fingers' closing axis
+            return handle_grasp_point(d.site_xpos[site], d.xpos[pot], d.xmat[pot].reshape(3, 3)[:, 0], finger)
+
+        pairs = [(i, lambda i=i, s=site: handle_point(i, s)) for i, site in enumerate(env._point_sites)]
+    return [(arm, point) for arm, point in pairs if arm not in env.held_arms]
+
+
+def scripted_grasp(
+    env: RobosuiteGoalEnv,
+    max_steps: int = 40,
+    close_steps: int = 6,
+    hover: float = 0.0,
+    close_within: float = 0.0,
+    grip: float = -1.0,
+    hover_tol: float = 0.01,
+) -> bool:
+    """Drive the grip sites of the driven arms (`grasp_points`) together onto their points (grip action `grip`
+    meanwhile: -1 opens the fingers, 0 keeps the reset's opening), first
+    to `hover` above them when `hover` > 0 (so the fingers come down onto a handle instead of sweeping into it), then
+    close the grippers for `close_steps` control steps, all within `max_steps`. With `close_within` > 0 the descent
+    stops when the hands stop moving (a fingertip resting on a handle bar: pressing on would tip the pot) and the
+    grippers close if every site is within `close_within` of its point. Returns whether every driven arm got there
+    and closed in time (False when no arm is driven)."""
+    pairs = grasp_points(env)
+    if not pairs:
+        return False
+    arms = [arm for arm, _ in pairs]
+
+    def points() -> np.ndarray:
+        return np.array([point() for _, point in pairs], dtype=np.float64)
+
+    used, reached = 0, True
+    if hover > 0.0:
+        lift = np.array([0.0, 0.0, hover])
+        used, reached = drive_grip_sites(env, arms, lambda: points() + lift, hover_tol, 0.04, max_steps, grip=grip)
     if reached:
-        sl = env.action_slices[0]
+        stall = 0.001 if close_within > 0.0 else 0.0
+        steps, reached = drive_grip_sites(env, arms, points, 0.008, 0.04, max_steps - used, stall=stall, grip=grip)
+        used += steps
+        if not reached and close_within > 0.0:
+            sites = [env._arm_refs[i]["site"] for i in arms]
+            reached = bool(np.all(np.linalg.norm(points() - env._d.site_xpos[sites], axis=-1) < close_within))
+    left = max_steps - used
+    if reached:
         action = np.zeros(env.action_space.shape[0])
-        action[sl.stop - 1] = 1.0  # close, arm still
+        for arm in arms:
+            action[env.action_slices[arm].stop - 1] = 1.0  # close, arm still
         for _ in range(min(close_steps, left)):
             env.robosuite_env.step(action[env._rs_order])
     env.robosuite_env.sim.forward()

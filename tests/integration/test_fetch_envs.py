@@ -49,3 +49,5 @@ def test_unknown_env_and_bad_options_are_named():
         make_env("CartPole-v1")
     with pytest.raises(ValueError, match="robots"):
         make_env("FetchReach-v4", robots=["Panda"])
+    with pytest.raises(ValueError, match="^held_arms"):
+        make_env("FetchReach-v4", held_arms=(0,))

@@ -190,7 +190,8 @@ def test_lift_starts_the_hand_over_the_cube(lift):
 
 def test_lift_grasp_start_holds_the_cube():
     """grasp_start_prob=1: every episode starts with the cube between the closed fingers, so raising the hand raises
-    the cube; resets stay reproducible under a seed. Out-of-range or other-task use is rejected by name."""
+    the cube; resets stay reproducible under a seed. Out-of-range use is rejected by name (TwoArmLift's grasped
+    starts: tests/integration/test_two_arm.py)."""
     env = make_robosuite_env("Lift", seed=0, grasp_start_prob=1.0)
     try:
         up = np.zeros(env.action_space.shape[0], np.float32)
@@ -208,8 +209,6 @@ def test_lift_grasp_start_holds_the_cube():
         env.close()
     with pytest.raises(ValueError, match="grasp_start_prob"):
         make_robosuite_env("Lift", grasp_start_prob=1.5)
-    with pytest.raises(ValueError, match="grasp_start_prob"):
-        make_robosuite_env("TwoArmLift", grasp_start_prob=0.5)
 
 
 def test_two_arm_scripted_level_lift_reaches_goal(two):
@@ -221,6 +220,8 @@ def test_two_arm_scripted_level_lift_reaches_goal(two):
 
 
 def test_one_arm_cannot_reach_two_arm_goal(two_held):
+    """A scripted one-arm grasp-and-lift never succeeds (a grasped start lifting one side:
+    test_two_arm.py::test_grasped_one_arm_lift_tilts_and_never_succeeds)."""
     env = two_held
     policy = _PickAndPlace(env, [0], ["handle0/pos"])
     rng = np.random.default_rng(0)

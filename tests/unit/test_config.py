@@ -42,11 +42,29 @@ def test_errors_name_the_field():
         resolve(["learner"], _parse(["--precision", "fp8"]))
 
 
-def test_grasp_start_needs_robosuite_lift():
+def test_grasp_start_needs_a_robosuite_lift_task():
     with pytest.raises(ConfigError, match="grasp_start_prob.*FetchPush"):
         resolve(["env", "actor"], None, {"env": "FetchPush-v4", "grasp_start_prob": 0.5})
-    c = resolve(["env", "actor"], None, {"env": "robosuite:Lift", "grasp_start_prob": 0.5})
-    assert c["actor"].grasp_start_prob == 0.5
+    for env in ("robosuite:Lift", "robosuite:TwoArmLift"):
+        c = resolve(["env", "actor"], None, {"env": env, "grasp_start_prob": 0.5})
+        assert c["actor"].grasp_start_prob == 0.5
+
+
+def test_held_arms_flag_toml_and_env_options():
+    """`held_arms` is a `--held-arms` flag and a TOML key; env_options() passes it to make_env as a tuple of ints
+    (absent when empty); malformed lists, duplicates and Fetch envs are errors naming the field."""
+    c = resolve(["env"], _parse(["--env", "robosuite:TwoArmLift", "--held-arms", "1"], sections=("env",)))
+    assert c["env"].env_options() == {"held_arms": (1,)}
+    c = resolve(["env"], None, {"env": {"env": "robosuite:TwoArmLift", "held_arms": " 1, 0 "}})
+    assert c["env"].env_options()["held_arms"] == (1, 0)
+    assert "held_arms" not in resolve(["env"], None, {"env": "robosuite:TwoArmLift"})["env"].env_options()
+    for bad in ("1,1", "one", "1,,2", "-1"):
+        with pytest.raises(ConfigError, match="^held_arms"):
+            resolve(["env"], None, {"env": "robosuite:TwoArmLift", "held_arms": bad})
+    with pytest.raises(ConfigError, match="^held_arms.*FetchPush"):
+        resolve(["env"], None, {"env": "FetchPush-v4", "held_arms": "0"})
+    with pytest.raises(ConfigError, match="^held_arms"):
+        resolve(["env"], None, {"env": "robosuite:TwoArmLift", "held_arms": 1})  # a TOML int, not a string
 
 
 def test_resolved_config_round_trips_through_toml(tmp_path):
