@@ -160,6 +160,8 @@ class ReplayConfig:
 
 
 PRECISIONS = ("fp32", "bf16", "auto")  # LearnerConfig.precision; learner.networks.resolve_precision maps them
+SYNERGY_REWARDS = ("joint", "true-next")  # LearnerConfig.synergy_reward (learner/synergy.py)
+TWO_ARM_ENV_PREFIX = "robosuite:TwoArm"  # environments the synergy reward applies to
 
 
 @dataclass
@@ -190,6 +192,22 @@ class LearnerConfig:
     prefetch: int = _f(4, "Outstanding batch requests kept in flight to the replay server.")
     checkpoint_every: int = _f(2000, "Updates between step-numbered checkpoints (latest.pt at every metrics row).")
     resume: bool = _f(False, "Resume networks, optimisers, normaliser and counters from checkpoints/latest.pt.")
+    synergy: str = _f(
+        "",
+        "Synergy reward: estimator file of `coop pretrain-estimators` (frozen single-arm models f_A, f_B); empty: off. "
+        "Two-arm environments only (robosuite:TwoArmLift).",
+    )
+    synergy_weight: float = _f(0.1, "Synergy: lambda in r = r_ext + lambda * bonus.")
+    synergy_reward: str = _f(
+        "joint",
+        "Synergy: 'joint' (r_int = ||f_joint(s,a) - f_B(f_A(s,a_A),a_B)||, f_joint trained online) or 'true-next' "
+        "(r_int = ||f_B(f_A(s,a_A),a_B) - s'_object||).",
+    )
+    synergy_gradient: bool = _f(
+        False, "Synergy ('joint' only): add the analytic term -lambda * r_int(s, pi(s)) / scale to the actor loss."
+    )
+    synergy_normalize: bool = _f(True, "Synergy: divide r_int by its running mean (about the last 1000 updates).")
+    synergy_clip: float = _f(5.0, "Synergy: clip the (normalised) r_int to [0, clip] before lambda (0: no clip).")
 
     def validate(self) -> None:
         _positive(self, "hidden", "layers", "batch_size", "target_update_every", "publish_every", "prefetch")
@@ -202,6 +220,14 @@ class LearnerConfig:
             raise ConfigError(f"precision: must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device: must be cpu, cuda or auto, got {self.device!r}")
+        if self.synergy_reward not in SYNERGY_REWARDS:
+            raise ConfigError(f"synergy_reward: must be one of {', '.join(SYNERGY_REWARDS)}, got {self.synergy_reward!r}")
+        if not self.synergy_weight >= 0.0:
+            raise ConfigError(f"synergy_weight: must be >= 0, got {self.synergy_weight}")
+        if not self.synergy_clip >= 0.0:
+            raise ConfigError(f"synergy_clip: must be >= 0 (0: no clip), got {self.synergy_clip}")
+        if self.synergy and self.synergy_gradient and self.synergy_reward != "joint":
+            raise ConfigError("synergy_gradient: the analytic gradient needs synergy_reward 'joint'")
 
 
 SECTIONS: dict[str, type] = {
@@ -304,6 +330,11 @@ def _validate_across(cfgs: dict[str, Any]) -> None:
     actor, env = cfgs.get("actor"), cfgs.get("env")
     if actor is not None and env is not None and actor.grasp_start_prob > 0.0 and env.env != "robosuite:Lift":
         raise ConfigError(f"grasp_start_prob: only robosuite:Lift starts episodes grasped, not {env.env}")
+    learner = cfgs.get("learner")
+    if learner is not None and env is not None and learner.synergy and not env.env.startswith(TWO_ARM_ENV_PREFIX):
+        raise ConfigError(
+            f"synergy: the synergy reward needs a two-arm environment (robosuite:TwoArmLift), not {env.env}"
+        )
 
 
 def _coerce(name: str, value: Any, kind: type) -> Any:

@@ -47,10 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_tool_parsers(sub) -> None:
-    from coop import eval_cmd, plot_cmd, status_cmd
+    from coop import eval_cmd, plot_cmd, pretrain_cmd, status_cmd
     from coop.tool_flags import register_tool
 
-    for module in (eval_cmd, status_cmd, plot_cmd):
+    for module in (eval_cmd, status_cmd, plot_cmd, pretrain_cmd):
         register_tool(sub, module)
 
 

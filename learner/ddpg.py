@@ -1,15 +1,19 @@
 """DDPG: the losses and the target update as pure functions, and a small stateful agent around them.
 
 The math (baselines' HER defaults):
-  y        = clip(r + gamma * Q'(s', pi'(s')), -1 / (1 - gamma), 0)         (sparse -1 / 0 rewards, no terminals)
+  y        = clip(r + gamma * Q'(s', pi'(s')), r_min / (1 - gamma), r_max / (1 - gamma))    (no terminals)
+             with rewards in [r_min, r_max]: [-1, 0] for the sparse rewards, so [-1 / (1 - gamma), 0]; a synergy
+             bonus raises r_max (learner/synergy.py)
   L_critic = mean((Q(s, a) - y)^2)
-  L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2)
+  L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2) [- mean(bonus(pi(s)))]
   target   = polyak * target + (1 - polyak) * online
 """
 
 from __future__ import annotations
 
 import copy
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -19,19 +23,29 @@ from common.config import LearnerConfig
 from learner.networks import Actor, Critic, resolve_precision
 
 
-def td_target(rewards: torch.Tensor, q_next: torch.Tensor, gamma: float, clip_return: float | None) -> torch.Tensor:
+def td_target(
+    rewards: torch.Tensor, q_next: torch.Tensor, gamma: float, clip_return: float | tuple[float, float] | None
+) -> torch.Tensor:
+    """r + gamma * Q', clipped to the return range: a (low, high) pair (either may be infinite), or a number c for
+    [-c, 0] (the sparse -1 / 0 rewards), or None for no clip."""
     y = rewards + gamma * q_next
-    if clip_return is not None:
-        y = torch.clamp(y, -clip_return, 0.0)
-    return y
+    if clip_return is None:
+        return y
+    lo, hi = (-float(clip_return), 0.0) if not isinstance(clip_return, tuple) else clip_return
+    return torch.clamp(y, None if math.isinf(lo) else lo, None if math.isinf(hi) else hi)
 
 
 def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.mean(torch.square(q - target))
 
 
-def actor_loss(q_pi: torch.Tensor, pi: torch.Tensor, action_l2: float, max_action: float) -> torch.Tensor:
-    return -torch.mean(q_pi) + action_l2 * torch.mean(torch.square(pi / max_action))
+def actor_loss(
+    q_pi: torch.Tensor, pi: torch.Tensor, action_l2: float, max_action: float, bonus: torch.Tensor | None = None
+) -> torch.Tensor:
+    """-mean(Q(s, pi)) + action_l2 * mean((pi / max_action)^2), minus mean(bonus) when a differentiable bonus of the
+    action (the synergy reward's analytic term, lambda included) is given."""
+    loss = -torch.mean(q_pi) + action_l2 * torch.mean(torch.square(pi / max_action))
+    return loss if bonus is None else loss - torch.mean(bonus)
 
 
 @torch.no_grad()
@@ -50,7 +64,16 @@ class UpdateResult:
 class DDPG:
     """Networks, target networks and optimisers; `update` takes normalised tensors."""
 
-    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, max_action: float, cfg: LearnerConfig, device: torch.device):
+    def __init__(
+        self,
+        obs_dim: int,
+        goal_dim: int,
+        act_dim: int,
+        max_action: float,
+        cfg: LearnerConfig,
+        device: torch.device,
+        reward_range: tuple[float, float] = (-1.0, 0.0),
+    ):
         self.cfg = cfg
         self.device = device
         self.max_action = max_action
@@ -66,11 +89,19 @@ class DDPG:
         # fused Adam: one kernel per step instead of a Python loop over parameters (about 10% of an update on CPU).
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
-        self.clip_return = 1.0 / (1.0 - cfg.gamma)
+        # The TD target's clip follows the reward range: [-1/(1-gamma), 0] for the sparse rewards.
+        self.clip_return = (reward_range[0] / (1.0 - cfg.gamma), reward_range[1] / (1.0 - cfg.gamma))
 
     def update(
-        self, obs_goal: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs_goal: torch.Tensor
+        self,
+        obs_goal: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_obs_goal: torch.Tensor,
+        actor_bonus: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> UpdateResult:
+        """One critic and one actor step. `actor_bonus(pi)`, if given, is a per-sample differentiable bonus of the
+        actor's action that the actor loss subtracts (its mean)."""
         with torch.no_grad():
             q_next = self.critic_target(next_obs_goal, self.actor_target(next_obs_goal))
             y = td_target(rewards, q_next, self.cfg.gamma, self.clip_return)
@@ -83,7 +114,8 @@ class DDPG:
         pi = self.actor(obs_goal)
         # The actor's gradient flows through the critic's input only: skip the critic's weight gradients.
         self.critic.requires_grad_(False)
-        la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action)
+        bonus = actor_bonus(pi) if actor_bonus is not None else None
+        la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action, bonus)
         self.actor_opt.zero_grad(set_to_none=True)
         la.backward()
         self.actor_opt.step()

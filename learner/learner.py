@@ -5,7 +5,8 @@ Call loop::
     publish weights (version 1)
     until the replay server reports total_env_steps:
         batch = source.next_batch()        # prefetched, never a round trip
-        update normaliser from the batch; one DDPG update
+        update normaliser from the batch; [synergy: r_int with f_joint, f_joint's step, r += lambda * bonus]
+        one DDPG update
         every target_update_every updates: average the target networks
         every publish_every updates: publish Weights (actor + normaliser statistics, policy_version += 1)
         every eval_every env steps: evaluate a snapshot of the policy in a background thread
@@ -44,6 +45,8 @@ from common.threads import keep_freed_heap
 from learner.batch_source import BatchSource
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
+from learner.synergy import SynergyReward, mix_rewards
+from learner.synergy import reward_range as synergy_reward_range
 
 
 def flush_denormals() -> bool:
@@ -176,7 +179,19 @@ class Learner:
         keep_freed_heap()  # no page faults on each update's fresh tensors (common/threads.py)
         flush_denormals()
         self.device = resolve_device(self.cfg.device)
-        self.agent = DDPG(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_action, self.cfg, self.device)
+        self.synergy = self._make_synergy()
+        reward_range = synergy_reward_range(self.cfg.synergy_weight, self.cfg.synergy_clip) if self.synergy else (-1.0, 0.0)
+        self.agent = DDPG(
+            spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_action, self.cfg, self.device, reward_range=reward_range
+        )
+        if self.synergy is not None:
+            lo, hi = self.agent.clip_return
+            print(
+                f"[learner] synergy: {self.cfg.synergy_reward} reward from {self.cfg.synergy}, lambda "
+                f"{self.cfg.synergy_weight}, normalise {self.cfg.synergy_normalize}, clip {self.cfg.synergy_clip}, "
+                f"analytic gradient {self.cfg.synergy_gradient}; TD target clipped to [{lo:.4g}, {hi:.4g}]",
+                flush=True,
+            )
         # What LearnerConfig.precision resolved to on this machine ("auto" -> bf16 or fp32).
         self.precision = "bf16" if self.agent.compute_dtype == torch.bfloat16 else "fp32"
         self.o_norm = Normalizer(spec.obs_dim, self.cfg.norm_eps, self.cfg.clip_range)
@@ -188,6 +203,7 @@ class Learner:
         self.elapsed_offset = 0.0
         self.env_steps_offset = 0
         self._losses: list[tuple[float, float, float]] = []
+        self._synergy_rows: list[tuple[float, float, int, float, float]] = []  # (sum r, sum r^2, n, bonus, f_joint loss)
         self._recent_losses = (float("nan"), float("nan"))
         self._rates_from = (time.monotonic(), 0, 0)  # (time, env_steps, updates) at the previous metrics row
         self._last_numbered = -1  # checkpoint_every periods already saved as step-numbered checkpoints
@@ -222,6 +238,17 @@ class Learner:
         self._weights_pub.put(w.encode())
         return w
 
+    def _make_synergy(self) -> SynergyReward | None:
+        """The synergy reward of LearnerConfig.synergy (None when off); the estimator file must match the run."""
+        if not self.cfg.synergy:
+            return None
+        c = self.cfg
+        return SynergyReward.from_file(
+            c.synergy, self.env_cfg.env, self.spec.obs_dim, self.spec.act_dim, reward=c.synergy_reward,
+            weight=c.synergy_weight, normalize=c.synergy_normalize, clip=c.synergy_clip, device=self.device,
+            seed=self.run_cfg.seed,
+        )
+
     # ------------------------------------------------------------------ one update
     def _inputs(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         c = self.cfg.clip_obs
@@ -239,7 +266,23 @@ class Learner:
         # Batches decoded from the wire are read-only views on the payload: copy the two small arrays torch keeps.
         act = torch.from_numpy(np.array(batch["actions"], np.float32)).to(dev)
         rew = torch.from_numpy(np.array(batch["rewards"], np.float32)).to(dev)
-        r = self.agent.update(og, act, rew, nog)
+        actor_bonus = None
+        if self.synergy is not None:
+            # Raw observations (obs, actions and next_obs are real; HER relabelled goals and rewards only). r_int
+            # comes from f_joint as it was before this batch; then f_joint takes one step on the batch.
+            obs_raw = torch.from_numpy(np.array(batch["obs"], np.float32)).to(dev)
+            next_raw = torch.from_numpy(np.array(batch["next_obs"], np.float32)).to(dev)
+            step = self.synergy.update(obs_raw, act, next_raw)
+            rew = mix_rewards(rew, step.bonus, self.cfg.synergy_weight)
+            r_sum = float(step.r_int.sum())
+            self._synergy_rows.append(
+                (r_sum, float(step.r_int.square().sum()), int(step.r_int.numel()),
+                 self.cfg.synergy_weight * float(step.bonus.mean()), step.joint_loss)
+            )
+            if self.cfg.synergy_gradient:
+                weight, synergy = self.cfg.synergy_weight, self.synergy
+                actor_bonus = lambda pi: weight * synergy.actor_term(obs_raw, pi)  # noqa: E731
+        r = self.agent.update(og, act, rew, nog, actor_bonus=actor_bonus)
         self._losses.append((r.critic_loss, r.actor_loss, r.q_mean))
         self._recent_losses = (r.critic_loss, r.actor_loss)
         self.updates += 1
@@ -348,6 +391,7 @@ class Learner:
             "eval_robosuite_success": res.flag_rate("robosuite_success") if res else None,
             "replay_rejected": self.status.rejected,
             "final": int(final),
+            **self._synergy_columns(),
         }
         if res is not None:
             self.last_eval_success = res.success_rate
@@ -356,6 +400,26 @@ class Learner:
         if res is not None or final:
             self.save_checkpoint(numbered=(self.updates // self.cfg.checkpoint_every) > self._last_numbered)
         self._rates_from = (now, self.env_steps, self.updates)
+
+    def _synergy_columns(self) -> dict:
+        """The row's synergy columns over the updates since the previous row (all None when synergy is off)."""
+        rows, self._synergy_rows = self._synergy_rows, []
+        out = dict.fromkeys(
+            ("synergy_reward_mean", "synergy_reward_std", "synergy_bonus_mean", "synergy_scale", "f_joint_loss")
+        )
+        if self.synergy is None:
+            return out
+        out["synergy_scale"] = self.synergy.scale
+        if not rows:
+            return out
+        a = np.array(rows, dtype=np.float64)
+        n = a[:, 2].sum()
+        mean = a[:, 0].sum() / n
+        out["synergy_reward_mean"] = float(mean)
+        out["synergy_reward_std"] = float(np.sqrt(max(0.0, a[:, 1].sum() / n - mean**2)))
+        out["synergy_bonus_mean"] = float(a[:, 3].mean())
+        out["f_joint_loss"] = float(np.nanmean(a[:, 4])) if self._finite(a[:, 4]) else None
+        return out
 
     @staticmethod
     def _finite(x: np.ndarray) -> bool:
@@ -399,6 +463,7 @@ class Learner:
             "env": self.env_cfg.env,
             "env_options": self.env_cfg.env_options(),
             "learner_cfg": self.cfg.__dict__,
+            "synergy": self.synergy.state_dict() if self.synergy is not None else None,
         }
         ckdir = self.run_dir / "checkpoints"
         tmp = ckdir / "latest.pt.tmp"
@@ -420,6 +485,11 @@ class Learner:
         self.policy_version = int(state["policy_version"])
         self.elapsed_offset = float(state.get("wall_time_s", 0.0))
         self.env_steps_offset = int(state.get("env_steps", 0))
+        if self.synergy is not None:
+            if state.get("synergy"):
+                self.synergy.load_state_dict(state["synergy"])
+            else:
+                print(f"[learner] resume: {path} has no synergy state; f_joint and the r_int scale start fresh", flush=True)
 
     def close(self) -> None:
         self.evaluator.close()

@@ -27,6 +27,13 @@ METRICS_COLUMNS = [
     "replay_rejected",
     "final",
     "eval_robosuite_success",  # robosuite tasks: share of evaluation episodes passing robosuite's own success check
+    # synergy runs (empty otherwise): the raw r_int over the row's updates' transitions, the mean bonus added to the
+    # rewards (lambda included), the running scale r_int is divided by, f_joint's mean training loss
+    "synergy_reward_mean",
+    "synergy_reward_std",
+    "synergy_bonus_mean",
+    "synergy_scale",
+    "f_joint_loss",
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag
@@ -45,6 +52,11 @@ TB_TAGS = {
     "actors_alive": "actors/alive",
     "policy_version": "charts/policy_version",
     "updates": "charts/updates",
+    "synergy_reward_mean": "synergy/reward_mean",
+    "synergy_reward_std": "synergy/reward_std",
+    "synergy_bonus_mean": "synergy/bonus_mean",
+    "synergy_scale": "synergy/scale",
+    "f_joint_loss": "losses/f_joint",
 }
 
 

@@ -342,6 +342,28 @@ class RobosuiteGoalEnv(gym.Env):
         r = self.compute_reward(obs["achieved_goal"], obs["desired_goal"], None)
         return {"is_success": float(r == 0), "robosuite_success": bool(self.robosuite_env._check_success())}
 
+    # ------------------------------------------------------------------------------------- recorded demonstrations
+    def robosuite_action(self, action: Any) -> np.ndarray:
+        """Our action vector(s) [..., a] in robosuite's own order (what `robosuite_env.step` and demonstration files
+        take)."""
+        return np.asarray(action)[..., self._rs_order]
+
+    def action_from_robosuite(self, rs_action: Any) -> np.ndarray:
+        """The inverse of `robosuite_action`: robosuite-ordered action(s) [..., a] in our per-arm order."""
+        return np.asarray(rs_action)[..., self._rs_index]
+
+    def observation_from_state(self, flat_state: Any) -> np.ndarray:
+        """The observation vector of a flattened MuJoCo state (robosuite's ``sim.get_state().flatten()``, as its
+        demonstration files store them): the state is set into this env's simulator, followed by an mj_forward."""
+        sim = self.robosuite_env.sim
+        flat_state = np.asarray(flat_state, dtype=np.float64)
+        size = sim.get_state().flatten().shape[0]
+        if flat_state.shape != (size,):
+            raise ValueError(f"state: this env's flattened MuJoCo state has {size} numbers, got shape {flat_state.shape}")
+        sim.set_state_from_flattened(flat_state)
+        sim.forward()
+        return self._observation_vector()
+
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
