@@ -36,6 +36,20 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="Early stopping: epochs without a better held-out loss (default: 0, off).")
     p.add_argument("--val-fraction", type=float, default=0.2, help="Share of each arm's episodes held out (default: 0.2).")
     p.add_argument("--noise", type=float, default=0.2, help="Action noise of the collection (default: 0.2).")
+    p.add_argument(
+        "--loss",
+        choices=("l2", "mse"),
+        default="l2",
+        help="Training loss on the normalised change: l2, the mean Euclidean distance (what the errors and r_int "
+        "measure; default), or mse, the mean squared error per entry. f_joint trains with the same.",
+    )
+    p.add_argument(
+        "--prior",
+        choices=("constant-velocity", "none"),
+        default="constant-velocity",
+        help="What the MLP's change is added to: the object coasting at its observed velocity for one control period "
+        "(default), or nothing (the MLP predicts the whole change).",
+    )
     p.add_argument("--from-hdf5", action="append", default=None, metavar="FILE",
                    help="robosuite demonstration file whose single-arm demos are added to the data (repeatable).")
     p.add_argument("--horizon", type=int, default=0, help="Episode length of the collection (0: the env's default).")
@@ -72,7 +86,8 @@ def collect(env_id: str, options: dict, episodes: int, workers: int, seed: int, 
         futures = {}
         for arm in range(n_arms):
             for start, count in _chunks(episodes, workers):
-                # Episode i of arm k is reset with seed + 1_000_000 * k + i, however the work is split.
+                # Episode i of arm k is reset with seed + 1_000_000 * k + i however the work is split (the action
+                # noise, drawn per worker call, does depend on the split).
                 fut = pool.submit(collect_single_arm_episodes, env_id, options, arm, count, seed + 1_000_000 * arm + start, noise)
                 futures[fut] = (arm, start)
         for fut in as_completed(futures):
@@ -127,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         layout = layout_entries(env.observation_layout())
         slices = [(s.start, s.stop) for s in env.action_slices]
         n_arms, obs_dim, act_dim = env.n_arms, env.observation_space["observation"].shape[0], env.action_space.shape[0]
+        prior_dt = 1.0 / float(env.robosuite_env.control_freq) if args.prior == "constant-velocity" else 0.0
         if n_arms != 2:
             raise ValueError(f"env: {args.env} has {n_arms} arm(s); the synergy estimators need two")
         # episodes[arm]: list of (obs [T+1, o], actions [T, a]) and where each came from
@@ -162,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
                 episodes[arm].append((o, a))
                 sources[arm]["collected"] += 1
 
-    fit_cfg = FitConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience, seed=args.seed)
+    fit_cfg = FitConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, patience=args.patience,
+                        seed=args.seed, loss=args.loss)
     models, summary = {}, {}
     for arm in range(n_arms):
         eps = episodes[arm]
@@ -171,10 +188,11 @@ def run(args: argparse.Namespace) -> int:
         train_idx, val_idx = split_episodes(len(eps), args.val_fraction, args.seed + arm)
         train = transitions_from_episodes([eps[i] for i in train_idx])
         heldout = transitions_from_episodes([eps[i] for i in val_idx])
-        model = ForwardModel(model_layout(layout, slices, (arm,)))
+        model = ForwardModel(model_layout(layout, slices, (arm,), prior_dt=prior_dt))
         _say(
             f"fitting arm{arm}: {len(train)} training / {len(heldout)} held-out transitions "
             f"({len(train_idx)} / {len(val_idx)} episodes), inputs {', '.join(model.layout.obs_fields)} + its action"
+            + (f"; constant-velocity prior over {prior_dt:g} s" if prior_dt else "")
         )
         res = fit_forward_model(model, train, heldout, fit_cfg, log=lambda m, arm=arm: _say(f"arm{arm} {m}"))
         _say(
@@ -200,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
             "object_fields": list(OBJECT_FIELDS),
             "object_context": list(OBJECT_CONTEXT),
             "arm_fields": list(ARM_FIELDS),
+            "prior_dt": prior_dt,
         },
         "env_options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
         "seed": args.seed,
@@ -207,8 +226,9 @@ def run(args: argparse.Namespace) -> int:
         "episodes_per_arm": args.episodes,
         "from_hdf5": [str(p) for p in args.from_hdf5 or ()],
         "collector": "actors.single_arm.collect_single_arm_episodes" + (" (stand-in)" if stand_in else ""),
+        "prior": args.prior,
         "fit": {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "patience": args.patience,
-                "val_fraction": args.val_fraction},
+                "val_fraction": args.val_fraction, "loss": args.loss},
         "arms": summary,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }

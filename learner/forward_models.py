@@ -81,6 +81,13 @@ class ModelLayout:
     target_index: tuple[int, ...]
     obs_fields: tuple[str, ...] = ()  # the layout names behind obs_index (documentation, error messages)
     target_fields: tuple[tuple[str, int], ...] = ()  # (name, size) behind target_index
+    # The constant-velocity prior (`constant_velocity_change`); prior_dt 0: none. Velocities are observation indices,
+    # pos / rot6 slots are positions within the target vector.
+    prior_dt: float = 0.0
+    linvel_index: tuple[int, ...] = ()
+    angvel_index: tuple[int, ...] = ()
+    pos_slot: tuple[int, ...] = ()
+    rot6_slot: tuple[int, ...] = ()
 
     def to_dict(self) -> dict:
         return {
@@ -89,16 +96,24 @@ class ModelLayout:
             "target_index": list(self.target_index),
             "obs_fields": list(self.obs_fields),
             "target_fields": [[n, s] for n, s in self.target_fields],
+            "prior_dt": float(self.prior_dt),
+            **{k: list(getattr(self, k)) for k in ("linvel_index", "angvel_index", "pos_slot", "rot6_slot")},
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelLayout:
+        ints = lambda k: tuple(int(i) for i in d.get(k, ()))  # noqa: E731
         return cls(
-            tuple(int(i) for i in d["obs_index"]),
-            tuple(int(i) for i in d["act_index"]),
-            tuple(int(i) for i in d["target_index"]),
+            ints("obs_index"),
+            ints("act_index"),
+            ints("target_index"),
             tuple(str(n) for n in d.get("obs_fields", ())),
             tuple((str(n), int(s)) for n, s in d.get("target_fields", ())),
+            float(d.get("prior_dt", 0.0)),
+            ints("linvel_index"),
+            ints("angvel_index"),
+            ints("pos_slot"),
+            ints("rot6_slot"),
         )
 
 
@@ -109,9 +124,12 @@ def model_layout(
     object_fields: Sequence[str] = OBJECT_FIELDS,
     object_context: Sequence[str] = OBJECT_CONTEXT,
     arm_fields: Sequence[str] = ARM_FIELDS,
+    prior_dt: float = 0.0,
 ) -> ModelLayout:
     """The layout of a model of `arms` (one arm: f_A or f_B; all arms: f_joint): the object state, its context, each
-    arm's `arm_fields` and each arm's action slice (`action_slices[i]`: a slice or a (start, stop) pair)."""
+    arm's `arm_fields` and each arm's action slice (`action_slices[i]`: a slice or a (start, stop) pair). With
+    `prior_dt` > 0 (the control period, s) the model adds the constant-velocity change of the object's ``pos`` and
+    ``rot6`` fields, read from its ``linvel`` and ``angvel`` fields (which must exist in the observation)."""
     obs_fields = [*object_fields, *object_context, *(f"arm{i}/{f}" for i in arms for f in arm_fields)]
     act_index: list[int] = []
     for i in arms:
@@ -121,16 +139,63 @@ def model_layout(
         start, stop = (sl.start, sl.stop) if isinstance(sl, slice) else sl
         act_index.extend(range(int(start), int(stop)))
     sizes = {name: stop - start for name, start, stop in layout_entries(layout)}
+    prior: dict = {}
+    if prior_dt > 0:
+        slots, start = {}, 0
+        for name in object_fields:
+            slots[name.rsplit("/", 1)[-1]] = tuple(range(start, start + sizes[name]))
+            obj = name.rsplit("/", 1)[0]
+            start += sizes[name]
+        if set(slots) - {"pos", "rot6"} or not slots:
+            raise ValueError(f"prior_dt: the constant-velocity prior predicts pos and rot6 fields only, not {list(slots)}")
+        prior = {
+            "prior_dt": float(prior_dt),
+            "linvel_index": tuple(field_indices(layout, [f"{obj}/linvel"])) if "pos" in slots else (),
+            "angvel_index": tuple(field_indices(layout, [f"{obj}/angvel"])) if "rot6" in slots else (),
+            "pos_slot": slots.get("pos", ()),
+            "rot6_slot": slots.get("rot6", ()),
+        }
     return ModelLayout(
         tuple(field_indices(layout, obs_fields)),
         tuple(act_index),
         tuple(field_indices(layout, object_fields)),
         tuple(obs_fields),
         tuple((name, sizes[name]) for name in object_fields),
+        **prior,
     )
 
 
+def constant_velocity_change(
+    obj: torch.Tensor, linvel: torch.Tensor | None, angvel: torch.Tensor | None, dt: float,
+    pos_slot: torch.Tensor | None, rot6_slot: torch.Tensor | None,
+) -> torch.Tensor:
+    """The change of the object state [..., n] (pos and rot6 at their slots) in `dt` s at constant velocity: pos
+    moves by v dt; the rotation matrix R by [w]x R dt (world-frame angular velocity w), applied to the two stored
+    columns of rot6 (row-major 3x2: R00, R01, R10, R11, R20, R21)."""
+    out = torch.zeros_like(obj)
+    if pos_slot is not None and pos_slot.numel():
+        out[..., pos_slot] = linvel * dt
+    if rot6_slot is not None and rot6_slot.numel():
+        r = obj[..., rot6_slot].reshape(*obj.shape[:-1], 3, 2)  # [..., row, column]
+        w = angvel.unsqueeze(-1).expand_as(r)
+        out[..., rot6_slot] = (torch.linalg.cross(w, r, dim=-2) * dt).reshape(*obj.shape[:-1], 6)
+    return out
+
+
 # ------------------------------------------------------------------------------------------------------ the model
+LOSSES = ("l2", "mse")
+
+
+def prediction_loss(out: torch.Tensor, target: torch.Tensor, kind: str = "l2") -> torch.Tensor:
+    """"l2": the mean L2 (Euclidean) distance between predicted and true normalised changes, the quantity the
+    held-out error and r_int measure; "mse": their mean squared difference per entry."""
+    if kind == "l2":
+        return torch.mean(torch.sqrt(torch.sum(torch.square(out - target), dim=-1) + 1e-12))
+    if kind == "mse":
+        return torch.mean(torch.square(out - target))
+    raise ValueError(f"loss: must be one of {', '.join(LOSSES)}, got {kind!r}")
+
+
 class ForwardModel(nn.Module):
     """s'_obj = f(s, a): the object's next state (see the module docstring)."""
 
@@ -149,6 +214,8 @@ class ForwardModel(nn.Module):
         self.register_buffer("in_std", torch.ones(n_in))
         self.register_buffer("delta_mean", torch.zeros(n_out))
         self.register_buffer("delta_std", torch.ones(n_out))
+        for name in ("linvel_index", "angvel_index", "pos_slot", "rot6_slot"):
+            self.register_buffer(name, torch.tensor(getattr(layout, name), dtype=torch.long), persistent=False)
 
     @property
     def in_dim(self) -> int:
@@ -164,6 +231,19 @@ class ForwardModel(nn.Module):
     def delta(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         return next_obs[..., self.target_index] - obs[..., self.target_index]
 
+    def prior_change(self, obs: torch.Tensor) -> torch.Tensor | float:
+        """The constant-velocity change of the object state (0 without the prior)."""
+        if self.layout.prior_dt <= 0:
+            return 0.0
+        return constant_velocity_change(
+            obs[..., self.target_index], obs[..., self.linvel_index], obs[..., self.angvel_index],
+            self.layout.prior_dt, self.pos_slot, self.rot6_slot,
+        )
+
+    def residual(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """What the MLP learns (before scaling): the change of the object state beyond the prior's."""
+        return self.delta(obs, next_obs) - self.prior_change(obs)
+
     def normalised_output(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """MLP(x): the predicted change of the object state, normalised."""
         x = torch.clamp((self.raw_inputs(obs, actions) - self.in_mean) / self.in_std, -INPUT_CLIP, INPUT_CLIP)
@@ -172,25 +252,35 @@ class ForwardModel(nn.Module):
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The predicted next object state [..., len(target_index)], in the observation's units."""
         out = self.normalised_output(obs, actions)
-        return obs[..., self.target_index] + self.delta_mean + self.delta_std * out
+        return obs[..., self.target_index] + self.prior_change(obs) + self.delta_mean + self.delta_std * out
 
-    def loss(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-        """L2 loss on the normalised change of the object state."""
-        target = (self.delta(obs, next_obs) - self.delta_mean) / self.delta_std
-        return torch.mean(torch.square(self.normalised_output(obs, actions) - target))
+    def loss(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor, kind: str = "l2") -> torch.Tensor:
+        """The loss on the normalised change of the object state (`prediction_loss`)."""
+        return self.loss_and_prediction(obs, actions, next_obs, kind)[0]
+
+    def loss_and_prediction(
+        self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor, kind: str = "l2"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The loss and, from the same forward pass, the predicted next object state (as `forward` gives it)."""
+        out = self.normalised_output(obs, actions)
+        prior = self.prior_change(obs)
+        target = (self.delta(obs, next_obs) - prior - self.delta_mean) / self.delta_std
+        pred = obs[..., self.target_index] + prior + self.delta_mean + self.delta_std * out
+        return prediction_loss(out, target, kind), pred
 
     @torch.no_grad()
     def set_normalizers(self, in_mean, in_std, delta_mean, delta_std) -> None:
         for name, v in (("in_mean", in_mean), ("in_std", in_std), ("delta_mean", delta_mean), ("delta_std", delta_std)):
             buf = getattr(self, name)
-            buf.copy_(torch.as_tensor(np.asarray(v), dtype=buf.dtype).reshape(buf.shape))
+            v = v if isinstance(v, torch.Tensor) else torch.as_tensor(np.asarray(v))
+            buf.copy_(v.reshape(buf.shape))
 
     @torch.no_grad()
     def fit_normalizers(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor) -> None:
         """Input mean and std, and the changes' root mean square, from a data set (floors IN_EPS and DELTA_EPS).
         Changes are scaled, not centred (delta_mean = 0): a zero output is "no change", the prediction of an object
         at rest (most of the steps of single-arm data), not the data set's average drift."""
-        x, d = self.raw_inputs(obs, actions).double(), self.delta(obs, next_obs).double()
+        x, d = self.raw_inputs(obs, actions).double(), self.residual(obs, next_obs).double()
         rms = d.square().mean(0).sqrt().clamp_min(DELTA_EPS)
         self.set_normalizers(x.mean(0), x.std(0, unbiased=False).clamp_min(IN_EPS), torch.zeros_like(rms), rms)
 
@@ -295,6 +385,7 @@ class FitConfig:
     lr: float = 1e-3
     patience: int = 0  # epochs without a better held-out loss before stopping (0: no early stopping)
     seed: int = 0
+    loss: str = "l2"  # prediction_loss kind
 
     def validate(self) -> None:
         for name in ("epochs", "batch_size"):
@@ -304,6 +395,8 @@ class FitConfig:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
         if self.patience < 0:
             raise ValueError(f"patience: must be >= 0, got {self.patience}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss: must be one of {', '.join(LOSSES)}, got {self.loss!r}")
 
 
 @dataclass
@@ -311,7 +404,7 @@ class FitResult:
     model_error: float  # held-out mean L2 error of the predicted next object state
     baseline_error: float  # the same for the no-change predictor
     epochs: int  # epochs run
-    best_epoch: int  # epoch of the lowest held-out loss (the weights kept when early stopping is on)
+    best_epoch: int  # epoch of the lowest held-out loss, 0 = untrained (the weights kept when early stopping is on)
     train_loss: list[float] = field(default_factory=list)  # per epoch (normalised units)
     val_loss: list[float] = field(default_factory=list)
     by_field: dict = field(default_factory=dict)
@@ -319,11 +412,11 @@ class FitResult:
 
 
 @torch.no_grad()
-def _mean_loss(model: ForwardModel, data: Transitions, batch: int = 4096) -> float:
+def _mean_loss(model: ForwardModel, data: Transitions, kind: str, batch: int = 4096) -> float:
     total = 0.0
     for i in range(0, len(data), batch):
         part = data.subset(slice(i, i + batch))
-        total += float(model.loss(part.obs, part.actions, part.next_obs)) * len(part)
+        total += float(model.loss(part.obs, part.actions, part.next_obs, kind)) * len(part)
     return total / max(1, len(data))
 
 
@@ -334,10 +427,10 @@ def fit_forward_model(
     cfg: FitConfig | None = None,
     log: Callable[[str], None] | None = None,
 ) -> FitResult:
-    """Fit the normalisers on `train`, zero the output layer (start from the no-change predictor), then Adam on
-    shuffled minibatches for `cfg.epochs` epochs; each epoch's
-    held-out loss is logged, and with `cfg.patience` > 0 training stops after that many epochs without improvement
-    and keeps the best epoch's weights (the held-out split then also chose the epoch). Returns the held-out errors."""
+    """Fit the normalisers on `train`, zero the output layer (start from the prior, or the no-change predictor), then
+    Adam on shuffled minibatches of `cfg.loss` for `cfg.epochs` epochs; each epoch's held-out loss is logged, and with
+    `cfg.patience` > 0 training stops after that many epochs without improvement and keeps the best epoch's weights
+    (epoch 0 included; the held-out split then also chose the epoch). Returns the held-out errors."""
     cfg = cfg or FitConfig()
     cfg.validate()
     if len(train) == 0 or len(heldout) == 0:
@@ -349,19 +442,22 @@ def fit_forward_model(
     model.zero_output()
     opt = torch.optim.Adam(model.net.parameters(), lr=cfg.lr)
     result = FitResult(math.nan, math.nan, 0, 0)
-    best, best_state, since = math.inf, None, 0
+    # Epoch 0, the untrained model (the prior, or no change), is a candidate too: early stopping never keeps a model
+    # worse on the held-out split than where it started.
+    best, since = _mean_loss(model, heldout, cfg.loss), 0
+    best_state = copy.deepcopy(model.state_dict()) if cfg.patience else None
     for epoch in range(1, cfg.epochs + 1):
         perm = torch.randperm(len(train), generator=gen)
         total = 0.0
         for i in range(0, len(train), cfg.batch_size):
             part = train.subset(perm[i : i + cfg.batch_size])
-            loss = model.loss(part.obs, part.actions, part.next_obs)
+            loss = model.loss(part.obs, part.actions, part.next_obs, cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(part)
         result.train_loss.append(total / len(train))
-        result.val_loss.append(_mean_loss(model, heldout))
+        result.val_loss.append(_mean_loss(model, heldout, cfg.loss))
         result.epochs = epoch
         if result.val_loss[-1] < best:
             best, result.best_epoch, since = result.val_loss[-1], epoch, 0

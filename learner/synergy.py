@@ -131,8 +131,8 @@ class SynergyStep:
 class SynergyReward:
     """Frozen f_A, f_B; the online f_joint with its Adam optimiser and running normalisers; the running scale of r_int.
 
-    Per learner update: ``step = synergy.update(obs, actions, next_obs)`` computes r_int with the current f_joint,
-    then trains f_joint one Adam step on the batch, then scales the bonus; the learner's rewards become
+    Per learner update: ``step = synergy.update(obs, actions, next_obs)`` trains f_joint one Adam step on the batch,
+    taking r_int from the forward pass of that step (f_joint as it was before the batch), then scales the bonus; the learner's rewards become
     ``mix_rewards(r_ext, step.bonus, synergy.weight)``. With the analytic gradient the actor loss gains ``-weight * mean(synergy.actor_term(obs, pi))``.
     """
 
@@ -148,6 +148,7 @@ class SynergyReward:
         lr: float = JOINT_LR,
         device: torch.device | str = "cpu",
         source: str = "",
+        loss: str = "l2",
     ) -> None:
         if reward not in REWARDS:
             raise ValueError(f"synergy_reward: must be one of {', '.join(REWARDS)}, got {reward!r}")
@@ -157,6 +158,7 @@ class SynergyReward:
             raise ValueError("synergy: f_A and f_B predict different object-state entries")
         self.device = torch.device(device)
         self.source = source  # the estimator file, for the checkpoint's record
+        self.loss = loss  # f_joint's training loss: the one f_A and f_B were fitted with (forward_models.prediction_loss)
         self.reward, self.weight, self.normalize, self.clip = reward, float(weight), bool(normalize), float(clip)
         self.f_a, self.f_b = f_a.to(self.device), f_b.to(self.device)
         for m in (self.f_a, self.f_b):  # frozen during RL
@@ -167,7 +169,8 @@ class SynergyReward:
         if self.f_joint is not None:
             if not torch.equal(self.f_joint.target_index.cpu(), f_a.target_index.cpu()):
                 raise ValueError("synergy: f_joint must predict the same object-state entries as f_A and f_B")
-            self.opt = torch.optim.Adam(self.f_joint.net.parameters(), lr=lr)
+            # fused Adam, as the DDPG optimisers: one kernel per step (on CPU too)
+            self.opt = torch.optim.Adam(self.f_joint.net.parameters(), lr=lr, fused=True)
             self.in_moments = RunningMoments(self.f_joint.in_dim, self.device)
             self.delta_moments = RunningMoments(self.f_joint.out_dim, self.device)
         self.scale_avg, self.scale_weight = 0.0, 0.0
@@ -208,12 +211,13 @@ class SynergyReward:
         f_joint = None
         if reward == "joint":
             fields = est.metadata.get("fields", {})
-            kw = {k: fields[k] for k in ("object_fields", "object_context", "arm_fields") if k in fields}
+            kw = {k: fields[k] for k in ("object_fields", "object_context", "arm_fields", "prior_dt") if k in fields}
             with torch.random.fork_rng(devices=[]):  # a seeded f_joint without moving the caller's generator
                 torch.manual_seed(seed)
                 f_joint = ForwardModel(model_layout(est.layout, est.action_slices, (0, 1), **kw), f_a.hidden, f_a.layers)
             f_joint.zero_output()  # f_joint starts as the no-change predictor, not as noise
-        return cls(f_a, f_b, f_joint, reward, weight, normalize, clip, device=device, source=str(path))
+        loss = str(est.metadata.get("fit", {}).get("loss", "l2"))
+        return cls(f_a, f_b, f_joint, reward, weight, normalize, clip, device=device, source=str(path), loss=loss)
 
     # ---------------------------------------------------------------------------------------------- the reward
     def composed(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -230,18 +234,25 @@ class SynergyReward:
     def train_joint(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor) -> float:
         """One Adam step of f_joint on the batch (its running normalisers first take in the batch); returns the loss
         (normalised units); nan in true-next mode, where there is no f_joint."""
+        return self._train_joint(obs, actions, next_obs)[0]
+
+    def _train_joint(
+        self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
+    ) -> tuple[float, torch.Tensor | None]:
+        """`train_joint`, also returning f_joint's prediction from the pass it trained on (before its step)."""
         if self.f_joint is None:
-            return math.nan
+            return math.nan, None
         fj = self.f_joint
-        self.in_moments.update(fj.raw_inputs(obs, actions))
-        self.delta_moments.update(fj.delta(obs, next_obs))
-        rms = self.delta_moments.rms(DELTA_EPS)  # changes scaled, not centred, as in the fitted models
-        fj.set_normalizers(*self.in_moments.mean_std(IN_EPS), torch.zeros_like(rms), rms)
-        loss = fj.loss(obs, actions, next_obs)
+        with torch.no_grad():
+            self.in_moments.update(fj.raw_inputs(obs, actions))
+            self.delta_moments.update(fj.residual(obs, next_obs))
+            rms = self.delta_moments.rms(DELTA_EPS)  # changes scaled, not centred, as in the fitted models
+            fj.set_normalizers(*self.in_moments.mean_std(IN_EPS), torch.zeros_like(rms), rms)
+        loss, pred = fj.loss_and_prediction(obs, actions, next_obs, self.loss)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        return float(loss.detach())
+        return float(loss.detach()), pred.detach()
 
     @property
     def scale(self) -> float:
@@ -257,9 +268,15 @@ class SynergyReward:
         return scale_bonus(r_int, self.scale, self.clip)
 
     def update(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor) -> SynergyStep:
-        """r_int with the current f_joint (before this batch trains it), then f_joint's step, then the bonus."""
-        r_int = self.bonus(obs, actions, next_obs)
-        loss = self.train_joint(obs, actions, next_obs)
+        """f_joint's step on the batch, with r_int taken from the forward pass it trains on (f_joint's weights as they
+        were before this batch; its normalisers already include it), then the bonus. Same r_int as `bonus` called
+        just before `train_joint`, one f_joint forward pass cheaper."""
+        if self.f_joint is None:
+            r_int = self.bonus(obs, actions, next_obs)
+            return SynergyStep(r_int, self.scaled(r_int), math.nan)
+        loss, pred_joint = self._train_joint(obs, actions, next_obs)
+        with torch.no_grad():
+            r_int = r_int_joint(pred_joint, self.composed(obs, actions))
         return SynergyStep(r_int, self.scaled(r_int), loss)
 
     def actor_term(self, obs: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:

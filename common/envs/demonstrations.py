@@ -93,7 +93,7 @@ def write_demonstrations(path: str | Path, env: Any, episodes: list[dict]) -> Pa
         data.attrs["env_info"] = json.dumps({"env_name": env.task})
         for i, ep in enumerate(episodes, start=1):
             grp = data.create_group(f"demo_{i}")
-            grp.attrs["model_file"] = ""
+            grp.attrs["model_file"] = env.robosuite_env.sim.model.get_xml()
             grp.create_dataset("states", data=np.asarray(ep["states"], dtype=np.float64))
             grp.create_dataset("actions", data=env.robosuite_action(np.asarray(ep["actions"], dtype=np.float64)))
             if "acting_arm" in ep:

@@ -60,6 +60,45 @@ def test_model_layout_reads_the_object_its_arms_and_their_action_slices():
         model_layout(LAYOUT, ACTION_SLICES, (0,), object_fields=("cube/pos",))
 
 
+def _rot6(rot: np.ndarray) -> np.ndarray:
+    return rot[:, :2].ravel()  # row-major 3x2, as the observation stores it
+
+
+def test_constant_velocity_prior_coasts_the_pose():
+    from learner.forward_models import constant_velocity_change
+
+    lay = model_layout(LAYOUT, ACTION_SLICES, (0,), prior_dt=0.05)
+    assert lay.prior_dt == 0.05 and lay.pos_slot == (0, 1, 2) and lay.rot6_slot == tuple(range(3, 9))
+    assert lay.linvel_index == tuple(range(89, 92)) and lay.angvel_index == tuple(range(92, 95))
+    yaw, w, v, dt = 0.3, np.array([0.0, 0.0, 2.0]), np.array([0.1, -0.2, 0.05]), 1e-3
+    rz = lambda a: np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])  # noqa: E731
+    obj = torch.tensor(np.concatenate([[1.0, 2.0, 3.0], _rot6(rz(yaw))]))[None]
+    got = constant_velocity_change(obj, torch.tensor(v)[None], torch.tensor(w)[None], dt,
+                                   torch.tensor(lay.pos_slot), torch.tensor(lay.rot6_slot))[0].numpy()
+    np.testing.assert_allclose(got[:3], v * dt)
+    np.testing.assert_allclose(got[3:], _rot6(rz(yaw + 2.0 * dt)) - _rot6(rz(yaw)), atol=1e-5)  # turning about z
+    # a fitted model with a zero MLP output predicts the coasting pose
+    model = ForwardModel(lay)
+    model.zero_output()
+    obs, act, _ = batch(4)
+    with torch.no_grad():
+        expected = obs[:, POT] + constant_velocity_change(obs[:, POT], obs[:, 89:92], obs[:, 92:95], 0.05,
+                                                          model.pos_slot, model.rot6_slot)
+        torch.testing.assert_close(model(obs, act), expected)
+    with pytest.raises(ValueError, match="prior_dt"):
+        model_layout(LAYOUT, ACTION_SLICES, (0,), object_fields=("pot/pos", "pot/linvel"), prior_dt=0.05)
+
+
+def test_prediction_losses_hand_checked():
+    from learner.forward_models import prediction_loss
+
+    out, target = torch.tensor([[3.0, 0.0], [0.0, 0.0]]), torch.tensor([[0.0, 4.0], [0.0, 0.0]])
+    assert float(prediction_loss(out, target, "l2")) == pytest.approx(2.5, abs=1e-5)  # (5 + 0) / 2
+    assert float(prediction_loss(out, target, "mse")) == pytest.approx(25 / 4)
+    with pytest.raises(ValueError, match="^loss: "):
+        prediction_loss(out, target, "l1")
+
+
 # ------------------------------------------------------------------------------------------------------ compose
 def _linear(model: ForwardModel, weight: torch.Tensor) -> None:
     """Make the model's MLP one linear map x -> weight @ x (identity normalisers)."""
@@ -131,6 +170,23 @@ def test_bonus_is_zero_when_f_joint_equals_the_composition():
     for t, expected in ((0.1, 0.1), (1.0, 1.0)):
         syn.f_joint.forward = lambda o, a, t=t: exact(o, a) + t * shift
         torch.testing.assert_close(syn.bonus(obs, act, nxt), torch.full((12,), expected * float(shift.norm())))
+
+
+def test_update_takes_r_int_from_f_joint_before_its_step_on_the_batch():
+    import copy
+
+    syn = SynergyReward(arm_model(0), arm_model(1, 1), joint_model(), normalize=False, clip=0.0)
+    for s in range(3):
+        syn.update(*batch(32, seed=s))
+    before = copy.deepcopy(syn.f_joint)
+    obs, act, nxt = batch(32, seed=7)
+    step = syn.update(obs, act, nxt)
+    fj = syn.f_joint
+    before.set_normalizers(fj.in_mean, fj.in_std, fj.delta_mean, fj.delta_std)  # they take in the batch first
+    with torch.no_grad():
+        expected = r_int_joint(before(obs, act), compose(syn.f_a, syn.f_b, obs, act))
+        torch.testing.assert_close(step.r_int, expected)
+        assert not torch.allclose(syn.bonus(obs, act, nxt), expected)  # f_joint has moved since
 
 
 def test_true_next_bonus_is_the_composed_models_error():
