@@ -62,9 +62,12 @@ def _say(msg: str) -> None:
     print(f"[pretrain] {msg}", flush=True)
 
 
+CHUNK_EPISODES = 10  # at most this many episodes per worker call: a progress line every ~15 s of simulation
+
+
 def _chunks(episodes: int, workers: int) -> list[tuple[int, int]]:
-    """(first episode, count) pieces of one arm's episodes, one per worker (fewer when there are fewer episodes)."""
-    size = math.ceil(episodes / max(1, workers))
+    """(first episode, count) pieces of one arm's episodes: one per worker, at most CHUNK_EPISODES each."""
+    size = min(CHUNK_EPISODES, math.ceil(episodes / max(1, workers)))
     return [(start, min(size, episodes - start)) for start in range(0, episodes, size)]
 
 

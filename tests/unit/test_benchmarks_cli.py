@@ -21,6 +21,7 @@ EXPECTED = {
     "weights_broadcast",
     "end_to_end",
     "time_to_success",
+    "synergy_update",
 }
 
 
