@@ -3,14 +3,17 @@
 A forward model predicts the object's next state from the current observation and (part of) the action:
 
     x        = clip(([s[obs_index], a[act_index]] - in_mean) / in_std, -5, 5)
-    s'_obj   = s[target_index] + delta_mean + delta_std * MLP(x)          (MLP: 4 hidden layers of 64, ReLU)
-    L        = mean((MLP(x) - (s'[target_index] - s[target_index] - delta_mean) / delta_std)^2)
+    prior    = the constant-velocity change over prior_dt (pos += v dt, R += [w]x R dt), or 0 (prior_dt = 0)
+    s'_obj   = s[target_index] + prior + delta_mean + delta_std * MLP(x)   (MLP: 4 hidden layers of 64, ReLU)
+    y        = (s'[target_index] - s[target_index] - prior - delta_mean) / delta_std
+    L        = mean_i ||MLP(x_i) - y_i||  ("l2", default)   or   mean((MLP(x) - y)^2)  ("mse")
 
-i.e. an L2 loss on the normalised *change* of the object state. Fitted models scale the change by its root mean
-square and do not centre it (delta_mean = 0), and their output layer starts at zero: an untrained model is the
-no-change predictor, and a zero output always means "the object stays where it is". The normaliser statistics (`in_mean`, `in_std`,
-`delta_mean`, `delta_std`) and the index layout (`obs_index`, `act_index`, `target_index`) are buffers of the
-module, so they travel with its state dict, its device and its file.
+i.e. a loss on the normalised *change* of the object state (beyond coasting, with the prior). Fitted models scale
+the change by its root mean square and do not centre it (delta_mean = 0), and their output layer starts at zero: an
+untrained model is the prior (or the no-change predictor). The "l2" loss is the mean Euclidean distance, the quantity
+the held-out error and r_int measure. The normaliser statistics (`in_mean`, `in_std`, `delta_mean`, `delta_std`)
+and the index layout (`obs_index`, `act_index`, `target_index`) are buffers of the module, so they travel with its
+state dict, its device and its file; the prior's indices and dt are in its `ModelLayout`.
 
 What the models read (`model_layout`; docs/design.md, "Synergy"): the object state ``pot/pos`` and ``pot/rot6``
 (predicted and, in a composition, written back), the object's velocities ``pot/linvel``, ``pot/angvel`` (read only),
