@@ -61,7 +61,7 @@ def controller_configs(controller: str, robots: list[str], action_frame: str = "
 # looking down at its centre, close enough that the object and the goal markers are more than a few pixels, wide
 # enough for both arms of TwoArmLift and goals 0.25 m above the table (robosuite's frontview is 1.6 m away;
 # agentview crops the second arm's goal).
-TABLE_CAMERA = {"name": "tableview", "pos": (0.95, 0.0, 1.30), "target": (0.0, 0.0, 0.93), "fovy": 45.0}
+TABLE_CAMERA = {"name": "tableview", "pos": (1.1, 0.0, 1.3), "target": (0.0, 0.0, 1.0), "fovy": 45.0}
 
 
 def look_at_xyaxes(pos, target) -> tuple[float, ...]:
