@@ -70,6 +70,20 @@ class WeightsSlot:
         return self._latest
 
 
+def actor_seed_words(seed: int, actor_id: int, incarnation: int = 0) -> list[int]:
+    """The actor's RNG seed. Incarnation 0 keeps the original (seed, actor_id); a restarted actor (incarnation k > 0)
+    gets a stream of its own, so it does not replay its predecessor's exploration noise."""
+    return [seed, actor_id] if incarnation == 0 else [seed, actor_id, incarnation]
+
+
+def first_reset_seed(seed: int, actor_id: int, incarnation: int = 0) -> int:
+    """Seed of the first environment reset (later resets continue each env's own generator)."""
+    base = seed * 1_000_003 + actor_id * 1000
+    if incarnation == 0:
+        return base
+    return int(np.random.SeedSequence([seed, actor_id, incarnation]).generate_state(1)[0]) % (2**31 - 1)
+
+
 class ActorProcess:
     def __init__(self, cfgs: dict, session: zenoh.Session, run_id: str, stop: threading.Event) -> None:
         self.run_cfg, self.env_cfg, self.cfg = cfgs["run"], cfgs["env"], cfgs["actor"]
@@ -82,7 +96,7 @@ class ActorProcess:
             opts["grasp_start_prob"] = self.cfg.grasp_start_prob
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
         self.spec = env_spec(self.envs[0])
-        self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])
+        self.rng = np.random.default_rng(actor_seed_words(self.run_cfg.seed, self.cfg.actor_id, self.cfg.incarnation))
         self.weights = WeightsSlot(self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim)
         self.policy: NumpyPolicy | None = None
         self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
@@ -190,6 +204,13 @@ class ActorProcess:
             raise TimeoutError(f"actor {self.ident}: no replay server alive for run {self.run_id!r}")
         first = True
         while not self.stop.is_set():
+            if not self._replay_alive.is_set():
+                # The replay server is gone (being restarted): an episode put now would be lost; wait, bounded.
+                if not self.wait_until_replay_alive(self.run_cfg.start_timeout_s):
+                    if self.stop.is_set():
+                        break
+                    raise TimeoutError(f"actor {self.ident}: replay server for run {self.run_id!r} gone for "
+                                       f"{self.run_cfg.start_timeout_s:g} s (start_timeout_s)")
             if not self._flow_open.is_set():
                 self.flow_waits += 1
                 # Flow control: the replay server's stats message that re-opens inserts releases us.
@@ -197,7 +218,7 @@ class ActorProcess:
                     pass
             if self.stop.is_set():
                 break
-            seed = self.run_cfg.seed * 1_000_003 + self.cfg.actor_id * 1000 if first else None
+            seed = first_reset_seed(self.run_cfg.seed, self.cfg.actor_id, self.cfg.incarnation) if first else None
             first = False
             self.step_round(seed)
 

@@ -43,9 +43,22 @@ class RunConfig:
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")
     start_timeout_s: float = _f(120.0, "Seconds to wait for components to come up before giving up.")
     launch_time: float = _f(0.0, "Unix time the job was launched; wall_time_s counts from it (0: from learner start).")
+    restart: bool = _f(
+        True,
+        "`coop train` restarts a component that dies: an actor afresh, the replay server from its snapshot, the "
+        "learner from its checkpoint (--no-restart: a dead replay server or learner ends the run, a dead actor is "
+        "reported and the others go on).",
+    )
+    max_restarts: int = _f(5, "Restarts of one component within --restart-window-s before `coop train` gives up on it.")
+    restart_window_s: float = _f(600.0, "Window, in seconds, over which --max-restarts counts a component's restarts.")
+    restart_backoff_s: float = _f(
+        1.0, "A component's first restart is immediate; later ones within the window wait this long, doubling (<= 30 s)."
+    )
 
     def validate(self) -> None:
-        _positive(self, "total_env_steps", "eval_every", "eval_episodes", "actors")
+        _positive(self, "total_env_steps", "eval_every", "eval_episodes", "actors", "restart_window_s")
+        if self.max_restarts < 0 or self.restart_backoff_s < 0:
+            raise ConfigError("max_restarts / restart_backoff_s: must be >= 0")
         if self.seed < 0:
             raise ConfigError(f"seed: must be >= 0, got {self.seed}")
 
@@ -108,6 +121,11 @@ class ActorConfig:
     """An actor process: environments, exploration, reporting."""
 
     actor_id: int = _f(0, "Index of this actor (seeds, keys and stats).")
+    incarnation: int = _f(
+        0,
+        "How many times this actor id was started before in this run (`coop train` counts them): seeds derive from "
+        "(seed, actor_id, incarnation), so a restarted actor does not repeat its predecessor's episodes.",
+    )
     envs_per_actor: int = _f(
         4,
         "Environments stepped in lockstep by one actor process: one policy pass serves all of them, so more "
@@ -124,6 +142,8 @@ class ActorConfig:
 
     def validate(self) -> None:
         _positive(self, "envs_per_actor")
+        if self.incarnation < 0:
+            raise ConfigError(f"incarnation: must be >= 0, got {self.incarnation}")
         if not 0.0 <= self.grasp_start_prob <= 1.0:
             raise ConfigError(f"grasp_start_prob: must be in [0, 1], got {self.grasp_start_prob}")
         if not 0.0 <= self.random_eps <= 1.0:
@@ -148,9 +168,21 @@ class ReplayConfig:
     batches_per_reply: int = _f(2, "Batches served per learner request.")
     stats_every_s: float = _f(1.0, "Seconds between replay stats and flow-control messages.")
     max_message_mb: float = _f(64.0, "Largest episode message accepted, in MiB.")
+    snapshot: str = _f(
+        "auto",
+        "Persist the buffer (episodes and counters) to RUN_DIR/replay/buffer.snapshot, so that a restarted replay "
+        "server or a resumed run starts where it was: on, off, or auto (on when --total-env-steps >= "
+        "--snapshot-min-env-steps).",
+    )
+    snapshot_every_s: float = _f(60.0, "Seconds between buffer snapshots (written in a background thread; also at exit).")
+    snapshot_min_env_steps: int = _f(
+        200_000, "--snapshot auto turns snapshots on for runs of at least this many env steps."
+    )
 
     def validate(self) -> None:
-        _positive(self, "capacity", "batches_per_reply")
+        _positive(self, "capacity", "batches_per_reply", "snapshot_every_s")
+        if self.snapshot not in SNAPSHOT_MODES:
+            raise ConfigError(f"snapshot: must be one of {', '.join(SNAPSHOT_MODES)}, got {self.snapshot!r}")
         if self.replay_k < 0:
             raise ConfigError(f"replay_k: must be >= 0, got {self.replay_k}")
         if self.samples_per_insert < 0 or self.samples_per_insert_tolerance < 0:
@@ -159,6 +191,7 @@ class ReplayConfig:
             raise ConfigError(f"min_size_to_sample: must be >= 1, got {self.min_size_to_sample}")
 
 
+SNAPSHOT_MODES = ("auto", "on", "off")  # ReplayConfig.snapshot
 PRECISIONS = ("fp32", "bf16", "auto")  # LearnerConfig.precision; learner.networks.resolve_precision maps them
 
 
@@ -188,12 +221,29 @@ class LearnerConfig:
         "auto (bf16 on a CPU with AMX, else fp32).",
     )
     prefetch: int = _f(4, "Outstanding batch requests kept in flight to the replay server.")
-    checkpoint_every: int = _f(2000, "Updates between step-numbered checkpoints (latest.pt at every metrics row).")
-    resume: bool = _f(False, "Resume networks, optimisers, normaliser and counters from checkpoints/latest.pt.")
+    checkpoint_every: int = _f(
+        2000,
+        "Updates between checkpoints (checkpoints/latest.pt and a step-numbered one, written atomically); also every "
+        "--checkpoint-every-s seconds, whichever comes first, and at exit.",
+    )
+    checkpoint_every_s: float = _f(60.0, "Seconds between checkpoints (see --checkpoint-every).")
+    keep_checkpoints: int = _f(5, "Step-numbered checkpoints kept (the oldest are deleted); latest.pt is kept too.")
+    resume: bool = _f(
+        False,
+        "Resume networks, optimisers, normaliser, counters and RNG states from checkpoints/latest.pt (or, when it is "
+        "unreadable, from the newest readable step-numbered checkpoint).",
+    )
+    replay_wait_s: float = _f(
+        120.0,
+        "Seconds the learner waits for a replay server (at start, or after losing it) before it checkpoints and exits "
+        "with an error; 0 waits for ever.",
+    )
 
     def validate(self) -> None:
         _positive(self, "hidden", "layers", "batch_size", "target_update_every", "publish_every", "prefetch")
-        _positive(self, "torch_threads", "checkpoint_every")
+        _positive(self, "torch_threads", "checkpoint_every", "checkpoint_every_s", "keep_checkpoints")
+        if self.replay_wait_s < 0:
+            raise ConfigError(f"replay_wait_s: must be >= 0, got {self.replay_wait_s}")
         if not 0.0 < self.gamma < 1.0:
             raise ConfigError(f"gamma: must be in (0, 1), got {self.gamma}")
         if not 0.0 <= self.polyak <= 1.0:

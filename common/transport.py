@@ -57,7 +57,8 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT / SIGTERM set `stop` so the main loop can finish, close its sessions and exit cleanly."""
+    """SIGINT / SIGTERM / SIGHUP set `stop` so the main loop can finish, close its sessions and exit cleanly (SIGHUP:
+    the terminal went away, which must not leave a run half-stopped)."""
 
     def handler(signum, frame):  # noqa: ARG001
         stop.set()
@@ -65,3 +66,5 @@ def install_stop_handlers(stop: threading.Event) -> None:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+        if hasattr(signal, "SIGHUP"):
+            signal.signal(signal.SIGHUP, handler)

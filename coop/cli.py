@@ -70,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(2, f"coop {args.command}: error: {e}\n")
     stop = threading.Event()
     install_stop_handlers(stop)
+    if args.command in ("replay", "learner", "actor"):
+        from coop.lifeline import watch_parent
+
+        watch_parent(stop)  # a child of `coop train`: stop when the launcher dies (coop/lifeline.py)
     try:
         if args.command == "train":
             from coop.launcher import train

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 from pathlib import Path
 
@@ -19,21 +20,53 @@ def _spec_and_reward(cfgs: dict):
         raise
 
 
-def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
-    """The replay server over Zenoh, until a Control 'stop' or `stop`."""
-    from replay_server.server import ReplayServer
+def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
+    """The replay service, restored from RUN_DIR/replay/buffer.snapshot when snapshots are on and one exists, with
+    its snapshotter (None when snapshots are off)."""
+    from common.runfiles import replay_snapshot_path
     from replay_server.service import ReplayService
+    from replay_server.snapshot import Snapshotter, snapshot_enabled
+
+    rc = cfgs["replay"]
+    service = ReplayService(spec, rc, rfn, seed=cfgs["run"].seed)
+    if not snapshot_enabled(rc.snapshot, cfgs["run"].total_env_steps, rc.snapshot_min_env_steps):
+        return service, None
+    snap = Snapshotter(service, replay_snapshot_path(run_dir), rc.snapshot_every_s, log=_say)
+    snap.restore()
+    return service, snap.start()
+
+
+def _say(line: str) -> None:
+    try:
+        print(line, flush=True)
+    except (OSError, ValueError):
+        pass  # stdout went away with the launcher
+
+
+def _run_dir(cfgs: dict, run_id: str) -> Path:
+    return Path(cfgs["run"].run_dir or os.path.join("runs", run_id))
+
+
+def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
+    """The replay server over Zenoh, until a Control 'stop' or `stop`; with snapshots on, a last snapshot at exit."""
+    from replay_server.server import ReplayServer
 
     spec, rfn, env = _spec_and_reward(cfgs)
-    service = ReplayService(spec, cfgs["replay"], rfn, seed=cfgs["run"].seed)
-    with open_session(cfgs["zenoh"]) as session:
-        server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
-        try:
-            print(f"[replay] run_id={run_id} serving (capacity {service.buffer.max_episodes * spec.horizon} transitions)", flush=True)
-            server.run(external_stop=stop)
-        finally:
-            server.close()
-            env.close()
+    service, snap = _replay_service(cfgs, spec, rfn, _run_dir(cfgs, run_id))
+    try:
+        with open_session(cfgs["zenoh"]) as session:
+            server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
+            try:
+                where = f", snapshots every {snap.every_s:g} s to {snap.path}" if snap else ", no snapshots"
+                _say(f"[replay] run_id={run_id} serving (capacity {service.buffer.max_episodes * spec.horizon} "
+                     f"transitions{where})")
+                server.run(external_stop=stop)
+            finally:
+                server.close()
+    finally:
+        if snap is not None:
+            snap.close(final=True)
+        env.close()
 
 
 def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
@@ -55,12 +88,11 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
         write_run_config(cfgs, run_dir, run_id)
     lc = cfgs["learner"]
     with open_session(cfgs["zenoh"]) as session:
-        server = None
+        server = snap = None
         if with_replay:
             from replay_server.server import ReplayServer
-            from replay_server.service import ReplayService
 
-            service = ReplayService(spec, cfgs["replay"], rfn, seed=cfgs["run"].seed)
+            service, snap = _replay_service(cfgs, spec, rfn, run_dir)
             server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
             source = InProcessBatchSource(service, lc.batch_size)
             stats_thread = threading.Thread(target=server.run, kwargs={"external_stop": stop}, daemon=True)
@@ -71,16 +103,15 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
             status_fn = None
         learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
         try:
-            print(
-                f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir}",
-                flush=True,
-            )
+            _say(f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir}")
             learner.run()
         finally:
             source.close()
             learner.close()
             if server is not None:
                 server.close()
+            if snap is not None:
+                snap.close(final=True)
 
 
 def run_actor(cfgs: dict, run_id: str, stop: threading.Event) -> None:

@@ -20,12 +20,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from common.threads import one_blas_thread
 from common.transport import free_tcp_port
 from coop.components import write_run_config
+from coop.lifeline import Lifeline
 from coop.progress import OutputFollower, ProgressView, make_view
+from coop.supervisor import RestartPolicy, RestartRecord, describe_exit, has_checkpoint, learner_finished, metrics_size
 
 GRACE_S = 15.0
 
@@ -42,14 +45,21 @@ def new_run_id() -> str:
 
 class Child:
     """One component process in its own session. Its output goes to `log_path`, or, with `pipe_output`, to pipes
-    (`proc.stdout`, `proc.stderr`) that the caller must drain (`follow_output`)."""
+    (`proc.stdout`, `proc.stderr`) that the caller must drain (`follow_output`). With a `lifeline` the child ends
+    when this process dies, by whatever signal (coop/lifeline.py)."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, pipe_output: bool = False) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, pipe_output: bool = False,
+                 lifeline: Lifeline | None = None) -> None:
         self.name = name
         self.log_path = log_path
-        self._log = open(log_path, "wb")
+        self._log = open(log_path, "ab")  # appending: a restarted component keeps its predecessor's log
         out = subprocess.PIPE if pipe_output else self._log
-        self.proc = subprocess.Popen(argv, stdout=out, stderr=out, env=_child_env(), start_new_session=True)
+        env = _child_env()
+        fds: tuple[int, ...] = ()
+        if lifeline is not None:
+            lifeline.env(env, log_path)
+            fds = lifeline.fds
+        self.proc = subprocess.Popen(argv, stdout=out, stderr=out, env=env, start_new_session=True, pass_fds=fds)
 
     def follow_output(self, view: ProgressView) -> OutputFollower:
         """Drain the pipes, line by line, into `view` and this child's log file (threads, until end of file)."""
@@ -112,58 +122,159 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     common_flags = ["--config", cfg_path, "--run-id", run_id, "--run-dir", str(run_dir)]
     n_actors = 1 if run.two_process else run.actors
     mode = "two-process" if run.two_process else f"{n_actors} actor(s)"
-    print(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub}", flush=True)
+    _say(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub}")
 
     view = make_view()
-    children: list[Child] = []
+    lifeline = Lifeline()
+    sup = _Supervisor(run, run_dir, view, lifeline, stop)
     logs = run_dir / "logs"
-    if run.two_process:
-        learner = Child("learner", base + ["learner", "--with-replay", *common_flags, "--listen", hub], logs / "learner.log", True)
-        children.append(learner)
-    else:
-        children.append(Child("replay", base + ["replay", *common_flags, "--listen", hub], logs / "replay.log"))
-        learner = Child("learner", base + ["learner", *common_flags, "--connect", hub], logs / "learner.log", True)
-        children.append(learner)
-    follower = learner.follow_output(view)
+    learner_flags = ["--with-replay", *common_flags, "--listen", hub] if run.two_process else [*common_flags, "--connect", hub]
+    if not run.two_process:
+        sup.add("replay", lambda restart: base + ["replay", *common_flags, "--listen", hub], logs / "replay.log")
+    sup.add("learner", lambda restart: base + ["learner", *learner_flags, *sup.resume_flag(restart)], logs / "learner.log",
+            pipe_output=True)
     for i in range(n_actors):
-        argv = base + ["actor", *common_flags, "--connect", hub, "--actor-id", str(i)]
-        children.append(Child(f"actor{i}", argv, logs / f"actor{i}.log"))
-
+        sup.add(f"actor{i}", lambda restart, i=i: base + ["actor", *common_flags, "--connect", hub, "--actor-id", str(i),
+                                                          "--incarnation", str(sup.record.next_incarnation(i))],
+                logs / f"actor{i}.log")
     rc = 0
-    lost: set[str] = set()  # actors that died: the run goes on while at least one is left
     try:
-        while True:
-            if stop.is_set():
-                print("[coop] interrupted: stopping all components", flush=True)
-                rc = 130
-                break
-            lrc = learner.poll()
-            if lrc is not None:
-                rc = lrc
-                if lrc != 0:
-                    print(f"[coop] learner exited with {lrc}", file=sys.stderr, flush=True)
-                break
-            failed = [c for c in children if c is not learner and c.poll() not in (None, 0) and c.name not in lost]
-            for c in failed:
-                print(f"[coop] {c.name} exited with {c.poll()}:\n{c.tail()}", file=sys.stderr, flush=True)
-                lost.add(c.name)
-            actors_left = [c for c in children if c.name.startswith("actor") and c.poll() is None]
-            if any(not c.name.startswith("actor") for c in failed) or (failed and not actors_left):
-                # Without the replay server, or with no actor left, the run cannot go on.
-                rc = 1
-                break
-            if failed:
-                print(f"[coop] continuing with {len(actors_left)} actor(s)", file=sys.stderr, flush=True)
-            stop.wait(0.2)
+        rc = sup.watch()
     finally:
-        _shutdown(children, graceful=(rc == 0))
-        follower.join(timeout=5.0)  # the learner has exited: its pipes reach end of file at once
+        _shutdown(list(sup.children.values()), graceful=(rc == 0))
+        sup.close()
         view.close()
-        for c in children:
-            c.close()
+        lifeline.close()
     if rc == 0:
-        print(f"[coop] done: {run_dir / 'metrics.csv'}", flush=True)
+        _say(f"[coop] done: {run_dir / 'metrics.csv'}")
     return rc
+
+
+def _say(line: str, err: bool = False) -> None:
+    """One launcher line; a terminal that went away (SIGHUP) is no reason to fail."""
+    try:
+        print(line, file=sys.stderr if err else sys.stdout, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+class _Supervisor:
+    """Starts the components, watches them, and restarts those that die (coop/supervisor.py has the policy).
+
+    The learner exiting 0 ends the run. Any other component that exits before the learner has written its final
+    metrics row (status 0 included: a stray Control 'stop') is dead: restarted when `run.restart`, else the run ends
+    (replay server) or goes on without it (an actor, while one is left)."""
+
+    def __init__(self, run, run_dir: Path, view: ProgressView, lifeline: Lifeline, stop: threading.Event) -> None:
+        self.run, self.run_dir, self.view, self.lifeline, self.stop = run, run_dir, view, lifeline, stop
+        self.policy = RestartPolicy(run.max_restarts, run.restart_window_s, run.restart_backoff_s)
+        self.record = RestartRecord.load(run_dir)
+        self.metrics_size_at_launch = metrics_size(run_dir)
+        self.children: dict[str, Child] = {}
+        self._argv: dict[str, Callable[[bool], list[str]]] = {}
+        self._logs: dict[str, tuple[Path, bool]] = {}
+        self._followers: list[OutputFollower] = []
+        self._pending: dict[str, tuple[float, int | None]] = {}  # name -> (monotonic start time, exit status)
+        self._restart_times: dict[str, list[float]] = {}
+        self._lost: set[str] = set()
+        self._done: set[str] = set()
+
+    def resume_flag(self, restart: bool) -> list[str]:
+        """A restarted learner resumes from its checkpoint (when it got as far as writing one)."""
+        return ["--resume"] if restart and has_checkpoint(self.run_dir) else []
+
+    def add(self, name: str, argv: Callable[[bool], list[str]], log: Path, pipe_output: bool = False) -> None:
+        self._argv[name], self._logs[name] = argv, (log, pipe_output)
+        self._start(name, restart=False)
+
+    def _start(self, name: str, restart: bool) -> Child:
+        log, pipe = self._logs[name]
+        old = self.children.get(name)
+        if old is not None:
+            old.close()
+        child = Child(name, self._argv[name](restart), log, pipe, self.lifeline)
+        self.children[name] = child
+        if pipe:
+            self._followers.append(child.follow_output(self.view))
+        if name.startswith("actor"):
+            self.record.save()  # the incarnation counter moved
+        return child
+
+    # ------------------------------------------------------------------ the watch loop
+    def watch(self) -> int:
+        """Until the learner exits 0 (the run is over), the launcher is stopped, or a component cannot go on."""
+        while True:
+            if self.stop.is_set():
+                _say("[coop] interrupted: stopping all components")
+                return 130
+            learner = self.children["learner"]
+            lrc = None if "learner" in self._pending else learner.poll()
+            if lrc == 0:
+                return 0
+            if lrc is not None and not self._died("learner", lrc):
+                _say(f"[coop] learner exited with {lrc}", err=True)
+                return lrc
+            for name, c in list(self.children.items()):
+                if name == "learner" or name in self._pending or name in self._lost or name in self._done:
+                    continue
+                crc = c.poll()
+                if crc is None:
+                    continue
+                if crc == 0 and learner_finished(self.run_dir, self.metrics_size_at_launch):
+                    self._done.add(name)  # stopped by the learner's Control 'stop' at the end of the run
+                    continue
+                if self._died(name, crc):
+                    continue
+                if not name.startswith("actor"):
+                    return 1  # without a replay server the run cannot go on
+                self._lost.add(name)
+                left = [n for n, x in self.children.items() if n.startswith("actor") and n not in self._lost
+                        and (x.poll() is None or n in self._pending)]
+                if not left:
+                    _say("[coop] no actor left: stopping", err=True)
+                    return 1
+                _say(f"[coop] continuing with {len(left)} actor(s)", err=True)
+            now = time.monotonic()
+            for name, (when, rc) in list(self._pending.items()):
+                if now >= when:
+                    del self._pending[name]
+                    self._restart(name, rc)
+            self.stop.wait(0.2)
+
+    def _died(self, name: str, rc: int) -> bool:
+        """Report a dead component; True when a restart is scheduled."""
+        c = self.children[name]
+        if not self.run.restart:
+            _say(f"[coop] {name} exited with {rc}:\n{c.tail()}", err=True)
+            return False
+        now = time.monotonic()
+        delay = self.policy.delay(self._restart_times.get(name, []), now)
+        if delay is None:
+            _say(f"[coop] {name} {describe_exit(rc)}: restarted {self.policy.max_restarts} times within "
+                 f"{self.policy.window_s:g} s already, giving up on it:\n{c.tail()}", err=True)
+            self.record.note_event(name, rc, "gave up")
+            self.record.save()
+            return False
+        how = {"replay": " from its snapshot", "learner": " from its checkpoint"}.get(name, "")
+        when = "now" if delay == 0 else f"in {delay:g} s"
+        _say(f"[coop] {name} {describe_exit(rc)}; restarting it{how} {when}:\n{c.tail(5)}", err=True)
+        self._pending[name] = (now + delay, rc)
+        return True
+
+    def _restart(self, name: str, rc: int | None) -> None:
+        self._restart_times.setdefault(name, []).append(time.monotonic())
+        how = "resumed from its checkpoint" if name == "learner" and has_checkpoint(self.run_dir) else "started again"
+        total = self.record.note_restart(name, rc, how)
+        self.record.save()
+        child = self._start(name, restart=True)
+        n = self.record.by_component.get(name, 0)
+        _say(f"[coop] restart {total}: {name} {how} (pid {child.proc.pid}; its restart {n} in this run)")
+
+    def close(self) -> None:
+        for f in self._followers:
+            f.join(timeout=5.0)  # the learner has exited: its pipes reach end of file at once
+        for c in self.children.values():
+            c.close()
 
 
 def _shutdown(children: list[Child], graceful: bool) -> None:

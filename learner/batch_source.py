@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from typing import Protocol
 
 import zenoh
@@ -46,6 +47,16 @@ class InProcessBatchSource:
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
         b = self.service.sample(self.batch_size, 1, timeout=timeout)
         return None if b is None else _split(b)[0]
+
+    def rng_state(self) -> dict | None:
+        """The in-process sampler's RNG state, for the learner's checkpoint (None if the service keeps none)."""
+        fn = getattr(self.service, "rng_state", None)
+        return fn() if callable(fn) else None
+
+    def set_rng_state(self, state: dict | None) -> None:
+        fn = getattr(self.service, "set_rng_state", None)
+        if state is not None and callable(fn):
+            fn(state)
 
     def close(self) -> None:
         pass
@@ -117,7 +128,10 @@ class ZenohBatchSource:
         except queue.Empty:
             return None
 
-    def close(self) -> None:
+    def close(self, timeout: float = 2.0) -> None:
+        """Stop prefetching. Waits at most `timeout` seconds in all: a query still in flight (its replay server was
+        killed) ends with the session, and the threads are daemons."""
         self._stop.set()
+        deadline = time.monotonic() + timeout
         for t in self._threads:
-            t.join(timeout=self.query_timeout_s + 1.0)
+            t.join(timeout=max(0.0, deadline - time.monotonic()))

@@ -9,12 +9,13 @@ Call loop::
         every target_update_every updates: average the target networks
         every publish_every updates: publish Weights (actor + normaliser statistics, policy_version += 1)
         every eval_every env steps: evaluate a snapshot of the policy in a background thread
+        every checkpoint_every updates or checkpoint_every_s seconds: checkpoint (atomic; learner/checkpoints.py)
+        no replay server alive for replay_wait_s: checkpoint, exit with an error
     final evaluation, final metrics row, checkpoint, Control('stop') to every component
 """
 
 from __future__ import annotations
 
-import os
 import queue
 import threading
 import time
@@ -40,8 +41,10 @@ from common.messages import (
 )
 from common.normalizer import Normalizer, normalize
 from common.policy import NumpyPolicy
+from common.runfiles import read_restarts
 from common.threads import keep_freed_heap
 from learner.batch_source import BatchSource
+from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
 
@@ -142,14 +145,47 @@ class Evaluator:
         while self.busy() and time.monotonic() < deadline:
             time.sleep(0.02)
 
-    def close(self) -> None:
+    def close(self, timeout: float = 10.0) -> None:
         try:
-            self._jobs.put(None, timeout=5.0)
+            self._jobs.put(None, timeout=min(5.0, timeout))
         except queue.Full:
             pass
-        self._thread.join(timeout=10.0)
-        if self._env is not None:
+        self._thread.join(timeout=timeout)
+        if self._env is not None and not self._thread.is_alive():  # never close an env an evaluation still steps
             self._env.close()
+
+
+class ReplayTimeout(TimeoutError):
+    """No replay server alive for LearnerConfig.replay_wait_s."""
+
+
+class ReplayWatch:
+    """Follows the replay server's liveliness token: how long none has been alive, and whether one came back after
+    being lost (a restarted replay server counts its env steps from its snapshot, not from where the last one was)."""
+
+    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+        self._lock = threading.Lock()
+        self.alive = False
+        self.lost_since = time.monotonic()  # none seen yet: waiting since start-up
+        self.returned = False  # alive again after a loss; the learner clears it when it has seen the new counts
+        self._was_lost = False
+        self._sub = session.liveliness().declare_subscriber(key_alive(run_id, "replay"), self._on, history=True)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive = True
+                self.returned = self._was_lost
+            else:
+                self.alive, self._was_lost, self.lost_since = False, True, time.monotonic()
+
+    def missing_for(self, now: float) -> float:
+        """Seconds without a replay server alive (0 while one is)."""
+        with self._lock:
+            return 0.0 if self.alive else now - self.lost_since
+
+    def close(self) -> None:
+        self._sub.undeclare()
 
 
 class Learner:
@@ -186,19 +222,30 @@ class Learner:
         self.status = ReplayStatus()
         self.start_wall = time.monotonic()
         self.elapsed_offset = 0.0
+        self.launch_offset_s = 0.0  # wall time of earlier launches of this run (a `coop train --resume`)
         self.env_steps_offset = 0
+        # The replay server's env_steps in the last status seen. A replay server that restarts counts from its
+        # snapshot (or 0): the drop moves into env_steps_offset, so the run's env_steps never go back.
+        self._replay_seen = 0
+        self._recount = False  # the next status may come from another replay server than _replay_seen's
+        self.restarts = 0
         self._losses: list[tuple[float, float, float]] = []
         self._recent_losses = (float("nan"), float("nan"))
         self._rates_from = (time.monotonic(), 0, 0)  # (time, env_steps, updates) at the previous metrics row
-        self._last_numbered = -1  # checkpoint_every periods already saved as step-numbered checkpoints
         self.last_eval_success = float("nan")
-        (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+        self.checkpoints = CheckpointStore(self.run_dir / "checkpoints", self.cfg.keep_checkpoints)
+        self.cadence = Cadence(self.cfg.checkpoint_every, self.cfg.checkpoint_every_s)
+        self.lease = VersionLease(self.checkpoints.dir / "policy_version.lease")
         if self.cfg.resume:
             self._load(self.run_dir / "checkpoints" / "latest.pt")
+        # Above every version a predecessor may have published (actors take only higher ones): VersionLease.
+        self.policy_version = max(self.policy_version, self.lease.granted)
+        self.cadence.reset(self.updates, time.monotonic())
         self._weights_pub = session.declare_publisher(key_weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "learner"))
         self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
         self.actors = ActorsAlive(session, run_id)
+        self.replay = ReplayWatch(session, run_id) if replay_status_fn is None else None
         self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes, self.run_cfg.seed + 10_000)
         self.metrics = MetricsWriter(self.run_dir)
 
@@ -218,6 +265,7 @@ class Learner:
 
     def publish_weights(self) -> Weights:
         self.policy_version += 1
+        self.lease.reserve(self.policy_version)
         w = self.current_weights()
         self._weights_pub.put(w.encode())
         return w
@@ -255,10 +303,46 @@ class Learner:
         return self.env_steps_offset + self.status.env_steps
 
     def wall_time(self) -> float:
-        """Seconds since the job was launched (`coop train` passes its launch time), else since this learner began."""
-        if self.run_cfg.launch_time > 0 and not self.cfg.resume:
-            return time.time() - self.run_cfg.launch_time
+        """Seconds since the job was launched (`coop train` passes its launch time; a resumed run adds the time of
+        its earlier launches), else since this learner began (plus a resumed checkpoint's time)."""
+        if self.run_cfg.launch_time > 0:
+            return self.launch_offset_s + time.time() - self.run_cfg.launch_time
         return self.elapsed_offset + time.monotonic() - self.start_wall
+
+    def _take_status(self, status: ReplayStatus) -> None:
+        if self.replay is not None and self.replay.returned:
+            self._recount, self.replay.returned = True, False
+        if self._recount and status.env_steps < self._replay_seen:
+            self.env_steps_offset += self._replay_seen - status.env_steps
+            self._replay_seen = status.env_steps
+        self._recount = False
+        self._replay_seen = max(self._replay_seen, status.env_steps)
+        self.status = status
+
+    def _check_replay(self, now: float, notice: list[float]) -> None:
+        """A visible message every 10 s while no replay server is alive; ReplayTimeout after replay_wait_s."""
+        if self.replay is None:
+            return
+        missing = self.replay.missing_for(now)
+        if missing <= 0:
+            notice[0] = 10.0
+            return
+        wait_s = self.cfg.replay_wait_s
+        if wait_s > 0 and missing >= wait_s:
+            raise ReplayTimeout(f"replay_wait_s: no replay server alive for run {self.run_id!r} for {wait_s:g} s")
+        if missing >= notice[0]:
+            limit = f"{wait_s:g} s" if wait_s > 0 else "for ever"
+            self._say(f"[learner] waiting for a replay server: none alive for {missing:.0f} s (waiting up to {limit}, "
+                      "--replay-wait-s)")
+            notice[0] += 10.0
+
+    @staticmethod
+    def _say(line: str) -> None:
+        """Print one line; a broken stdout (the launcher died and took the pipe) is not an error."""
+        try:
+            print(line, flush=True)
+        except (OSError, ValueError):
+            pass
 
     def run(self) -> None:
         flush_denormals()  # the flag is per thread: set it in the thread that trains
@@ -268,28 +352,41 @@ class Learner:
         self._rates_from = (time.monotonic(), self.env_steps, self.updates)
         next_log = time.monotonic() + run.log_every_s
         next_stats = 0.0
-        while not self.stop.is_set():
-            got = self.source.next_batch(timeout=0.2)
-            if got is not None:
-                batch, self.status = got
-                self.train_step(batch)
-            elif self.replay_status_fn is not None:
-                self.status = self.replay_status_fn()
-            now = time.monotonic()
-            if self.env_steps >= next_eval and self.env_steps < run.total_env_steps:
-                self.evaluator.submit(
-                    _EvalJob(self.env_steps, self.policy_version, self.current_weights(), self._eval_seed(), self.wall_time())
-                )
-                next_eval = (self.env_steps // run.eval_every + 1) * run.eval_every
-            self._drain_evaluations()
-            if now >= next_log:
+        notice = [10.0]  # seconds without a replay server at which the next waiting message is printed
+        try:
+            while not self.stop.is_set():
+                got = self.source.next_batch(timeout=0.2)
+                if got is not None:
+                    batch, status = got
+                    self._take_status(status)
+                    self.train_step(batch)
+                elif self.replay_status_fn is not None:
+                    self._take_status(self.replay_status_fn())
+                now = time.monotonic()
+                self._check_replay(now, notice)
+                if self.cadence.due(self.updates, now):
+                    self.save_checkpoint(numbered=True)
+                if self.env_steps >= next_eval and self.env_steps < run.total_env_steps:
+                    self.evaluator.submit(
+                        _EvalJob(self.env_steps, self.policy_version, self.current_weights(), self._eval_seed(), self.wall_time())
+                    )
+                    next_eval = (self.env_steps // run.eval_every + 1) * run.eval_every
+                self._drain_evaluations()
+                if now >= next_log:
+                    self._row(self.env_steps, self.policy_version, None)
+                    next_log = now + run.log_every_s
+                if now >= next_stats:
+                    self._publish_stats()
+                    next_stats = now + 1.0
+                if self.env_steps >= run.total_env_steps:
+                    break
+        except ReplayTimeout as e:
+            self._say(f"[learner] {e}: checkpointing and exiting")
+            try:
                 self._row(self.env_steps, self.policy_version, None)
-                next_log = now + run.log_every_s
-            if now >= next_stats:
-                self._publish_stats()
-                next_stats = now + 1.0
-            if self.env_steps >= run.total_env_steps:
-                break
+            finally:
+                self.save_checkpoint(numbered=True)
+            raise
         self.finish()
 
     def _eval_seed(self) -> int:
@@ -303,19 +400,22 @@ class Learner:
     def finish(self) -> None:
         """Final evaluation (synchronous), final row, checkpoint, then tell every component to stop.
 
-        When stopped by a signal (Ctrl-C) the checkpoint comes first and the final row carries no evaluation, so
-        the process exits within the launcher's grace period whatever the environment's speed."""
+        When stopped by a signal (Ctrl-C, SIGTERM, SIGHUP, the launcher's death) the checkpoint comes first and the
+        final row carries no evaluation, so the process exits within the launcher's grace period whatever the
+        environment's speed. Whatever fails in the evaluation or the row, the checkpoint is written."""
         interrupted = self.stop.is_set()
         if interrupted:
-            self.save_checkpoint()
+            self.save_checkpoint(numbered=True)
             self._row(self.env_steps, self.policy_version, None, final=True)
         else:
-            w = self.publish_weights()
-            self.evaluator.wait_idle(timeout=120.0)
-            self._drain_evaluations()
-            res = self.evaluator.evaluate_now(w, self._eval_seed())
-            self._row(self.env_steps, self.policy_version, res, final=True)
-            self.save_checkpoint()
+            try:
+                w = self.publish_weights()
+                self.evaluator.wait_idle(timeout=120.0)
+                self._drain_evaluations()
+                res = self.evaluator.evaluate_now(w, self._eval_seed())
+                self._row(self.env_steps, self.policy_version, res, final=True)
+            finally:
+                self.save_checkpoint(numbered=True)
         self._publish_stats()
         reason = "interrupted" if interrupted else "budget reached"
         self.session.put(key_control(self.run_id), Control("stop", reason).encode())
@@ -348,14 +448,18 @@ class Learner:
             "eval_robosuite_success": res.flag_rate("robosuite_success") if res else None,
             "replay_rejected": self.status.rejected,
             "final": int(final),
+            "restarts": self._read_restarts(),
         }
         if res is not None:
             self.last_eval_success = res.success_rate
         self.metrics.write(row)
         self._print_progress(row)
-        if res is not None or final:
-            self.save_checkpoint(numbered=(self.updates // self.cfg.checkpoint_every) > self._last_numbered)
         self._rates_from = (now, self.env_steps, self.updates)
+
+    def _read_restarts(self) -> int:
+        """Component restarts by `coop train` (RUN_DIR/supervisor.json, written by the launcher)."""
+        self.restarts = max(self.restarts, read_restarts(self.run_dir))
+        return self.restarts
 
     @staticmethod
     def _finite(x: np.ndarray) -> bool:
@@ -364,8 +468,8 @@ class Learner:
     def _print_progress(self, row: dict) -> None:
         fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
         keys = ("wall_time_s", "env_steps", "updates", "policy_version", "eval_success", "train_success", "critic_loss",
-                "env_steps_per_s", "updates_per_s", "actors_alive", "final")
-        print(f"[learner] total_env_steps={self.run_cfg.total_env_steps} " + " ".join(f"{k}={fmt(row[k])}" for k in keys), flush=True)
+                "env_steps_per_s", "updates_per_s", "actors_alive", "restarts", "final")
+        self._say(f"[learner] total_env_steps={self.run_cfg.total_env_steps} " + " ".join(f"{k}={fmt(row[k])}" for k in keys))
 
     def _publish_stats(self) -> None:
         values = {
@@ -379,6 +483,7 @@ class Learner:
             "wall_time_s": self.wall_time(),
             "device": str(self.device),
             "precision": self.precision,
+            "restarts": self.restarts,
         }
         if hasattr(self.source, "replies_via_shm"):  # a ZenohBatchSource: how the batches travel
             values["batch_replies"] = self.source.replies
@@ -400,19 +505,33 @@ class Learner:
             "env_options": self.env_cfg.env_options(),
             "learner_cfg": self.cfg.__dict__,
         }
-        ckdir = self.run_dir / "checkpoints"
-        tmp = ckdir / "latest.pt.tmp"
-        torch.save(state, tmp)
-        os.replace(tmp, ckdir / "latest.pt")
-        if numbered:
-            self._last_numbered = self.updates // self.cfg.checkpoint_every
-            torch.save(state, ckdir / f"env_steps_{self.env_steps:09d}.pt")
-        return ckdir / "latest.pt"
+        state.update(self._continuation_state())
+        path = self.checkpoints.save(state, self.env_steps, numbered=numbered)
+        self.cadence.reset(self.updates, time.monotonic())
+        return path
+
+    def _continuation_state(self) -> dict:
+        """What a resumed learner needs beyond the networks to carry on exactly: RNG states (torch, numpy, Python, and
+        the in-process replay sampler's), the counters' offsets and the launch it belongs to."""
+        rng = rng_state()
+        sampler_state = getattr(self.source, "rng_state", None)
+        if callable(sampler_state):
+            rng["sampler"] = sampler_state()
+        return {
+            "rng": rng,
+            "env_steps_offset": self.env_steps_offset,
+            "replay_env_steps_seen": self._replay_seen,
+            "launch_time": self.run_cfg.launch_time,
+            "launch_offset_s": self.launch_offset_s,
+            "restarts": self.restarts,
+            "saved_at": time.time(),
+        }
 
     def _load(self, path: Path) -> None:
-        if not path.exists():
-            raise FileNotFoundError(f"resume: no checkpoint at {path}")
-        state = torch.load(path, map_location=self.device, weights_only=False)
+        """Resume from `path` (latest.pt) or, when it is unreadable, the newest readable checkpoint beside it."""
+        state, path = self.checkpoints.load_newest(map_location=self.device, log=self._say)
+        self._say(f"[learner] resuming from {path}: updates={state['updates']} policy_version={state['policy_version']} "
+                  f"env_steps={state.get('env_steps', 0)}")
         self.agent.load_state_dict(state["agent"])
         self.o_norm.load_state_dict(state["o_norm"])
         self.g_norm.load_state_dict(state["g_norm"])
@@ -420,11 +539,29 @@ class Learner:
         self.policy_version = int(state["policy_version"])
         self.elapsed_offset = float(state.get("wall_time_s", 0.0))
         self.env_steps_offset = int(state.get("env_steps", 0))
+        self._restore_continuation(state)
+
+    def _restore_continuation(self, state: dict) -> None:
+        restore_rng(state.get("rng"))
+        sampler = (state.get("rng") or {}).get("sampler")
+        if sampler is not None and callable(getattr(self.source, "set_rng_state", None)):
+            self.source.set_rng_state(sampler)
+        if "env_steps_offset" in state:  # older checkpoints: the replay server counted from 0 after a resume
+            self.env_steps_offset = int(state["env_steps_offset"])
+            self._replay_seen = int(state["replay_env_steps_seen"])
+        self._recount = True  # the replay server may not be the one this checkpoint saw
+        same_launch = self.run_cfg.launch_time > 0 and state.get("launch_time") == self.run_cfg.launch_time
+        # A learner restarted within one `coop train` launch keeps that launch's clock; a new launch adds the time
+        # the run had when it stopped.
+        self.launch_offset_s = float(state.get("launch_offset_s", 0.0)) if same_launch else self.elapsed_offset
+        self.restarts = int(state.get("restarts", 0))
 
     def close(self) -> None:
-        self.evaluator.close()
+        self.evaluator.close(timeout=2.0 if self.stop.is_set() else 10.0)
         self.metrics.close()
         self.actors.close()
+        if self.replay is not None:
+            self.replay.close()
         for e in (self._weights_pub, self._stats_pub, self._token):
             try:
                 e.undeclare()

@@ -27,6 +27,7 @@ METRICS_COLUMNS = [
     "replay_rejected",
     "final",
     "eval_robosuite_success",  # robosuite tasks: share of evaluation episodes passing robosuite's own success check
+    "restarts",  # component restarts by `coop train` so far (RUN_DIR/supervisor.json)
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag
@@ -45,6 +46,7 @@ TB_TAGS = {
     "actors_alive": "actors/alive",
     "policy_version": "charts/policy_version",
     "updates": "charts/updates",
+    "restarts": "charts/restarts",
 }
 
 

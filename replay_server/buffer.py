@@ -65,6 +65,43 @@ class EpisodeBuffer:
         self.n_episodes = min(self.max_episodes, self.n_episodes + n)
         self.episodes_inserted += n
 
+    def chronological(self) -> np.ndarray:
+        """Ring slots of the stored episodes, oldest first."""
+        if self.n_episodes < self.max_episodes:
+            return np.arange(self.n_episodes)
+        return (self._next + np.arange(self.max_episodes)) % self.max_episodes
+
+    def copy_episodes(self) -> dict[str, np.ndarray]:
+        """A copy of the stored episodes, oldest first (what a snapshot writes)."""
+        order = self.chronological()
+        if self.n_episodes == self.max_episodes and self._next:
+            # a wrapped ring: two contiguous slices are cheaper to copy than a gather
+            parts = lambda a: np.concatenate([a[self._next :], a[: self._next]])  # noqa: E731
+        else:
+            parts = lambda a: a[: len(order)].copy()  # noqa: E731
+        return {
+            "obs": parts(self.obs),
+            "achieved_goal": parts(self.achieved_goal),
+            "desired_goal": parts(self.desired_goal),
+            "actions": parts(self.actions),
+        }
+
+    def load_episodes(self, arrays: dict[str, np.ndarray], episodes_inserted: int) -> int:
+        """Replace the contents with `arrays` (episodes oldest first, as `copy_episodes` gives them); when there are
+        more than fit, the newest are kept. Returns the episodes stored."""
+        obs, ag, g, actions = (arrays[k] for k in ("obs", "achieved_goal", "desired_goal", "actions"))
+        self.check_shapes(obs, ag, g, actions)
+        n = min(actions.shape[0], self.max_episodes)
+        first = actions.shape[0] - n
+        self.obs[:n] = obs[first:]
+        self.achieved_goal[:n] = ag[first:]
+        self.desired_goal[:n] = g[first:]
+        self.actions[:n] = actions[first:]
+        self.n_episodes = n
+        self._next = n % self.max_episodes
+        self.episodes_inserted = int(episodes_inserted)
+        return n
+
     def sample(self, batch_size: int, replay_k: int, reward_fn: RewardFn, rng: np.random.Generator) -> HerBatch:
         return sample_her_batch(
             self.obs,

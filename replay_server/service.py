@@ -38,6 +38,9 @@ class ReplayService:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
+        # Taken by inserts (before _lock) and by a snapshot's copy, which so holds off inserts but never sampling.
+        self._insert_lock = threading.Lock()
+        self.stats_extras: list[Callable[[], dict]] = []  # more values for stats (e.g. the snapshotter's)
         self._closed = False
         self.inserted = 0  # transitions
         self.samples = 0  # sampled transitions
@@ -52,7 +55,7 @@ class ReplayService:
     # ------------------------------------------------------------------ inserting
     def insert(self, eps: Episodes) -> None:
         """Insert validated episodes; raises ValueError (nothing stored) if they do not fit this buffer."""
-        with self._cond:
+        with self._insert_lock, self._cond:
             self.buffer.check_shapes(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
             self.buffer.insert(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
             self.inserted += eps.n * self.buffer.horizon
@@ -135,10 +138,63 @@ class ReplayService:
             insert_allowed=self._insert_allowed_locked(),
         )
 
+    # ------------------------------------------------------------------ persistence (replay_server/snapshot.py)
+    def snapshot_state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """A consistent copy of the stored episodes (oldest first) and of every counter: the buffer's, the rate
+        limiter's (inserted, samples), the sampler's RNG and the recent success/returns. Inserts wait for the copy
+        (a memcpy of the stored episodes); sampling never does."""
+        with self._insert_lock:
+            with self._lock:
+                meta = {
+                    "inserted": self.inserted,
+                    "samples": self.samples,
+                    "rejected": self.rejected,
+                    "episodes_inserted": self.buffer.episodes_inserted,
+                    "rng": self._rng.bit_generator.state,
+                    "success": list(self._success),
+                    "returns": list(self._returns),
+                    "spec": {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim,
+                             "act_dim": self.spec.act_dim, "horizon": self.spec.horizon},
+                }
+            arrays = self.buffer.copy_episodes()  # inserts are held off, so no lock is needed to read the ring
+        return meta, arrays
+
+    def restore_state(self, meta: dict, arrays: dict[str, np.ndarray]) -> int:
+        """Load what `snapshot_state` gave (read back from disk); ValueError naming the field when it belongs to
+        another environment. Returns the episodes stored."""
+        want = {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim, "act_dim": self.spec.act_dim,
+                "horizon": self.spec.horizon}
+        for k, v in want.items():
+            if meta.get("spec", {}).get(k) != v:
+                raise ValueError(f"snapshot: spec.{k} is {meta.get('spec', {}).get(k)!r}, this run's is {v}")
+        with self._insert_lock, self._cond:
+            n = self.buffer.load_episodes(arrays, int(meta["episodes_inserted"]))
+            self.inserted = int(meta["inserted"])
+            self.samples = int(meta["samples"])
+            self.rejected = int(meta.get("rejected", 0))
+            self._success.extend(float(x) for x in meta.get("success", []))
+            self._returns.extend(float(x) for x in meta.get("returns", []))
+            if meta.get("rng"):
+                self._rng.bit_generator.state = meta["rng"]
+            self._flow_state = self._insert_allowed_locked()
+            self._cond.notify_all()
+        return n
+
+    def rng_state(self) -> dict:
+        with self._lock:
+            return self._rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        with self._lock:
+            self._rng.bit_generator.state = state
+
     def stats_values(self) -> dict:
         """Everything `coop status` shows about the replay server."""
         s = self.status()
         elapsed = max(1e-9, time.monotonic() - self.started)
+        extras: dict = {}
+        for fn in self.stats_extras:
+            extras.update(fn())
         return {
             **s.to_dict(),
             "bytes": self.buffer.nbytes,
@@ -147,6 +203,7 @@ class ReplayService:
             "sample_rate": self.samples / elapsed,
             "last_reject_reason": self.last_reject_reason,
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
+            **extras,
         }
 
     def close(self) -> None:
