@@ -59,6 +59,19 @@ def flush_denormals() -> bool:
     return bool(torch.set_flush_denormal(True))
 
 
+def carry_env_steps(offset: int, seen: int, reported: int, new_server: bool) -> tuple[int, int]:
+    """(offset, seen) after a replay status reporting `reported` env steps, the run's env steps being offset + the
+    replay server's count.
+
+    `seen` is the highest count seen from the current replay server. A status from a server that may be new (one
+    came back after being lost, or the learner just resumed) with a lower count means that server counts from its
+    snapshot (or from 0): the difference moves into the offset, so the run's count never goes back. Otherwise a
+    lower count is only an older status overtaken by a newer one (prefetch threads) and changes nothing."""
+    if new_server and reported < seen:
+        return offset + seen - reported, reported
+    return offset, max(seen, reported)
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -299,8 +312,9 @@ class Learner:
     # ------------------------------------------------------------------ the loop
     @property
     def env_steps(self) -> int:
-        """Env steps of the whole run: the replay server's count plus what a resumed checkpoint had already done."""
-        return self.env_steps_offset + self.status.env_steps
+        """Env steps of the whole run: the replay server's count (the highest seen) plus what earlier replay servers
+        counted (`carry_env_steps`)."""
+        return self.env_steps_offset + self._replay_seen
 
     def wall_time(self) -> float:
         """Seconds since the job was launched (`coop train` passes its launch time; a resumed run adds the time of
@@ -312,11 +326,10 @@ class Learner:
     def _take_status(self, status: ReplayStatus) -> None:
         if self.replay is not None and self.replay.returned:
             self._recount, self.replay.returned = True, False
-        if self._recount and status.env_steps < self._replay_seen:
-            self.env_steps_offset += self._replay_seen - status.env_steps
-            self._replay_seen = status.env_steps
+        self.env_steps_offset, self._replay_seen = carry_env_steps(
+            self.env_steps_offset, self._replay_seen, status.env_steps, self._recount
+        )
         self._recount = False
-        self._replay_seen = max(self._replay_seen, status.env_steps)
         self.status = status
 
     def _check_replay(self, now: float, notice: list[float]) -> None:

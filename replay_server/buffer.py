@@ -86,19 +86,27 @@ class EpisodeBuffer:
             "actions": parts(self.actions),
         }
 
-    def load_episodes(self, arrays: dict[str, np.ndarray], episodes_inserted: int) -> int:
+    @property
+    def next_slot(self) -> int:
+        """The ring slot the next episode goes to."""
+        return self._next
+
+    def load_episodes(self, arrays: dict[str, np.ndarray], episodes_inserted: int, next_slot: int = 0) -> int:
         """Replace the contents with `arrays` (episodes oldest first, as `copy_episodes` gives them); when there are
-        more than fit, the newest are kept. Returns the episodes stored."""
+        more than fit, the newest are kept. A full ring of the same capacity is laid out as it was (the oldest at
+        `next_slot`), so the same sampler draws pick the same episodes. Returns the episodes stored."""
         obs, ag, g, actions = (arrays[k] for k in ("obs", "achieved_goal", "desired_goal", "actions"))
         self.check_shapes(obs, ag, g, actions)
         n = min(actions.shape[0], self.max_episodes)
         first = actions.shape[0] - n
-        self.obs[:n] = obs[first:]
-        self.achieved_goal[:n] = ag[first:]
-        self.desired_goal[:n] = g[first:]
-        self.actions[:n] = actions[first:]
+        start = next_slot % self.max_episodes if n == self.max_episodes == actions.shape[0] else 0
+        slots = (start + np.arange(n)) % self.max_episodes
+        self.obs[slots] = obs[first:]
+        self.achieved_goal[slots] = ag[first:]
+        self.desired_goal[slots] = g[first:]
+        self.actions[slots] = actions[first:]
         self.n_episodes = n
-        self._next = n % self.max_episodes
+        self._next = int((start + n) % self.max_episodes)
         self.episodes_inserted = int(episodes_inserted)
         return n
 

@@ -51,6 +51,7 @@ class ReplayService:
         self._on_flow_change = on_flow_change
         self._flow_state = True
         self.started = time.monotonic()
+        self._rate_base = (0, 0)  # (inserted, samples) when this server started: restored counts are not its rate
 
     # ------------------------------------------------------------------ inserting
     def insert(self, eps: Episodes) -> None:
@@ -150,6 +151,7 @@ class ReplayService:
                     "samples": self.samples,
                     "rejected": self.rejected,
                     "episodes_inserted": self.buffer.episodes_inserted,
+                    "next_slot": self.buffer.next_slot,
                     "rng": self._rng.bit_generator.state,
                     "success": list(self._success),
                     "returns": list(self._returns),
@@ -168,7 +170,7 @@ class ReplayService:
             if meta.get("spec", {}).get(k) != v:
                 raise ValueError(f"snapshot: spec.{k} is {meta.get('spec', {}).get(k)!r}, this run's is {v}")
         with self._insert_lock, self._cond:
-            n = self.buffer.load_episodes(arrays, int(meta["episodes_inserted"]))
+            n = self.buffer.load_episodes(arrays, int(meta["episodes_inserted"]), int(meta.get("next_slot", 0)))
             self.inserted = int(meta["inserted"])
             self.samples = int(meta["samples"])
             self.rejected = int(meta.get("rejected", 0))
@@ -177,6 +179,7 @@ class ReplayService:
             if meta.get("rng"):
                 self._rng.bit_generator.state = meta["rng"]
             self._flow_state = self._insert_allowed_locked()
+            self._rate_base = (self.inserted, self.samples)
             self._cond.notify_all()
         return n
 
@@ -199,8 +202,8 @@ class ReplayService:
             **s.to_dict(),
             "bytes": self.buffer.nbytes,
             "capacity": self.buffer.max_episodes * self.buffer.horizon,
-            "insert_rate": self.inserted / elapsed,
-            "sample_rate": self.samples / elapsed,
+            "insert_rate": (s.env_steps - self._rate_base[0]) / elapsed,
+            "sample_rate": (s.samples - self._rate_base[1]) / elapsed,
             "last_reject_reason": self.last_reject_reason,
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
             **extras,
