@@ -53,8 +53,12 @@ def snapshot_enabled(mode: str, total_env_steps: int, min_env_steps: int) -> boo
     raise ValueError(f"snapshot: must be auto, on or off, got {mode!r}")
 
 
+def _bytes(a: np.ndarray) -> memoryview:
+    return memoryview(np.ascontiguousarray(a).reshape(-1)).cast("B")  # flat: an empty array casts too
+
+
 def _crc(a: np.ndarray, crc: int = 0) -> int:
-    view = memoryview(np.ascontiguousarray(a)).cast("B")
+    view = _bytes(a)
     for i in range(0, len(view), CHUNK):
         crc = zlib.crc32(view[i : i + CHUNK], crc)
     return crc
@@ -89,7 +93,7 @@ def write_snapshot(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.
     def write(fh: IO[bytes]) -> None:
         fh.write(head)
         for a in arrays.values():
-            view = memoryview(a).cast("B")
+            view = _bytes(a)
             for i in range(0, len(view), CHUNK):
                 fh.write(view[i : i + CHUNK])
             fh.write(b"\0" * _pad(a.nbytes))
@@ -124,7 +128,7 @@ def read_snapshot(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarra
                 if a.nbytes != e["nbytes"]:
                     raise SnapshotError(f"{path}: {e['name']}: shape and size disagree")
                 fh.seek(base + e["offset"])
-                if fh.readinto(memoryview(a).cast("B")) != a.nbytes:
+                if a.nbytes and fh.readinto(_bytes(a)) != a.nbytes:
                     raise SnapshotError(f"{path}: {e['name']}: truncated")
                 if _crc(a) != e["crc32"]:
                     raise SnapshotError(f"{path}: {e['name']}: CRC mismatch")

@@ -47,12 +47,13 @@ def test_interrupt_stops_every_process_and_keeps_a_checkpoint(tmp_path, sig):
             proc.wait()
 
 
-def test_killed_actor_is_reported_and_the_run_finishes(tmp_path):
+def test_without_restarts_a_killed_actor_is_reported_and_the_run_finishes(tmp_path):
     from tests.e2e.helpers import final_row
 
     run_dir = tmp_path / "run"
     argv = [sys.executable, "-m", "coop", "train", "--env", "FetchReach-v4", "--actors", "2", "--total-env-steps",
-            "3000", "--eval-every", "1000", "--eval-episodes", "5", "--run-dir", str(run_dir), "--log-every-s", "1"]
+            "3000", "--eval-every", "1000", "--eval-episodes", "5", "--run-dir", str(run_dir), "--log-every-s", "1",
+            "--no-restart"]  # with restarts (the default) the actor would be restarted: tests/e2e/test_survive.py
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     try:

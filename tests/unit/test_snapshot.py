@@ -120,3 +120,10 @@ def test_sampling_does_not_wait_for_a_snapshot(tiny_spec):
 def test_snapshot_modes():
     assert snapshot_enabled("auto", 200_000, 200_000) and not snapshot_enabled("auto", 5000, 200_000)
     assert snapshot_enabled("on", 10, 200_000) and not snapshot_enabled("off", 10**9, 200_000)
+
+
+def test_an_empty_buffer_snapshots_and_restores(tmp_path, tiny_spec):
+    svc = _service(tiny_spec)
+    r = Snapshotter(svc, tmp_path / "s", 60.0, log=lambda _: None).snapshot_now(force=True)
+    assert r.episodes == 0
+    assert Snapshotter(_service(tiny_spec), tmp_path / "s", 60.0, log=lambda _: None).restore() == 0
