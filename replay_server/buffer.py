@@ -11,6 +11,8 @@ import numpy as np
 from common.envs import EnvSpec
 from replay_server.her import HerBatch, RewardFn, sample_her_batch
 
+EPISODE_ARRAYS = ("obs", "achieved_goal", "desired_goal", "actions")
+
 
 class EpisodeBuffer:
     """Not thread-safe: `replay_server.service.ReplayService` serialises access."""
@@ -85,6 +87,26 @@ class EpisodeBuffer:
             "desired_goal": parts(self.desired_goal),
             "actions": parts(self.actions),
         }
+
+    @property
+    def first_slot(self) -> int:
+        """The ring slot of the oldest stored episode."""
+        return self._next if self.n_episodes == self.max_episodes else 0
+
+    def empty_copy(self, n: int) -> dict[str, np.ndarray]:
+        """Uninitialised arrays for `n` episodes, shaped like the ring's."""
+        return {k: np.empty((n, *getattr(self, k).shape[1:]), np.float32) for k in EPISODE_ARRAYS}
+
+    def copy_range(self, dest: dict[str, np.ndarray], first_slot: int, a: int, b: int) -> None:
+        """Copy the episodes at chronological positions [a, b) of a ring whose oldest episode is at `first_slot`
+        into dest[...][a:b] (at most two contiguous slices per array)."""
+        s0, length = (first_slot + a) % self.max_episodes, b - a
+        k = min(length, self.max_episodes - s0)
+        for name in EPISODE_ARRAYS:
+            src, out = getattr(self, name), dest[name]
+            out[a : a + k] = src[s0 : s0 + k]
+            if k < length:
+                out[a + k : b] = src[: length - k]
 
     @property
     def next_slot(self) -> int:

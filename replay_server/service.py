@@ -20,6 +20,8 @@ from replay_server.buffer import EpisodeBuffer
 from replay_server.her import RewardFn
 from replay_server.rate_limiter import RateLimiter
 
+SNAPSHOT_CHUNK_EPISODES = 256  # episodes copied per hold of the insert lock during a snapshot
+
 
 class ReplayService:
     def __init__(
@@ -140,26 +142,51 @@ class ReplayService:
         )
 
     # ------------------------------------------------------------------ persistence (replay_server/snapshot.py)
-    def snapshot_state(self) -> tuple[dict, dict[str, np.ndarray]]:
+    def snapshot_state(self, chunk_episodes: int = SNAPSHOT_CHUNK_EPISODES) -> tuple[dict, dict[str, np.ndarray]]:
         """A consistent copy of the stored episodes (oldest first) and of every counter: the buffer's, the rate
-        limiter's (inserted, samples), the sampler's RNG and the recent success/returns. Inserts wait for the copy
-        (a memcpy of the stored episodes); sampling never does."""
-        with self._insert_lock:
-            with self._lock:
-                meta = {
-                    "inserted": self.inserted,
-                    "samples": self.samples,
-                    "rejected": self.rejected,
-                    "episodes_inserted": self.buffer.episodes_inserted,
-                    "next_slot": self.buffer.next_slot,
-                    "rng": self._rng.bit_generator.state,
-                    "success": list(self._success),
-                    "returns": list(self._returns),
-                    "spec": {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim,
-                             "act_dim": self.spec.act_dim, "horizon": self.spec.horizon},
-                }
-            arrays = self.buffer.copy_episodes()  # inserts are held off, so no lock is needed to read the ring
-        return meta, arrays
+        limiter's (inserted, samples), the sampler's RNG and the recent success/returns, as they were at the call.
+
+        Sampling never waits for it. Inserts wait for at most one chunk's memcpy (`chunk_episodes` episodes, 1.8 MB
+        of FetchPush): the episodes are copied oldest first, a chunk at a time under the insert lock, and a ring
+        overwrites its oldest episodes first, so the inserts in between land on slots already copied (or on empty
+        ones) and the copy stays the state of the call. Should inserts ever outrun the copy, the copy is redone
+        holding inserts off throughout."""
+        # The destination first, its fresh pages faulted in (a third of the cost at 1 M transitions), before the state
+        # is taken: the chunks must follow it closely, ahead of the inserts that overwrite the oldest episodes.
+        room = min(self.buffer.max_episodes, self.buffer.n_episodes + 1024)
+        spare = self.buffer.empty_copy(room)
+        for arr in spare.values():
+            for i in range(0, len(arr), chunk_episodes):  # in chunks: one long numpy call would hold the GIL
+                arr[i : i + chunk_episodes] = 0.0
+        with self._insert_lock:  # the state, and the first (oldest) chunk before any insert can overwrite it
+            meta = self._snapshot_meta()
+            n, first, e0 = self.buffer.n_episodes, self.buffer.first_slot, self.buffer.episodes_inserted
+            dest = {k: v[:n] for k, v in spare.items()} if n <= room else self.buffer.empty_copy(n)
+            self.buffer.copy_range(dest, first, 0, min(n, chunk_episodes))
+        for a in range(chunk_episodes, n, chunk_episodes):
+            b = min(n, a + chunk_episodes)
+            with self._insert_lock:
+                overwritten = max(0, n + self.buffer.episodes_inserted - e0 - self.buffer.max_episodes)
+                if overwritten > a:  # an insert reached episodes not yet copied
+                    meta = self._snapshot_meta()
+                    return meta, self.buffer.copy_episodes()
+                self.buffer.copy_range(dest, first, a, b)
+        return meta, dest
+
+    def _snapshot_meta(self) -> dict:
+        with self._lock:
+            return {
+                "inserted": self.inserted,
+                "samples": self.samples,
+                "rejected": self.rejected,
+                "episodes_inserted": self.buffer.episodes_inserted,
+                "next_slot": self.buffer.next_slot,
+                "rng": self._rng.bit_generator.state,
+                "success": list(self._success),
+                "returns": list(self._returns),
+                "spec": {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim,
+                         "act_dim": self.spec.act_dim, "horizon": self.spec.horizon},
+            }
 
     def restore_state(self, meta: dict, arrays: dict[str, np.ndarray]) -> int:
         """Load what `snapshot_state` gave (read back from disk); ValueError naming the field when it belongs to

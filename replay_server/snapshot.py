@@ -64,26 +64,31 @@ def _crc(a: np.ndarray, crc: int = 0) -> int:
     return crc
 
 
-def buffer_checksum(arrays: dict[str, np.ndarray]) -> str:
-    """CRC-32 of the episodes' contents, oldest first, over the arrays in a fixed order (8 hex digits): the same
-    number for a buffer before its snapshot and after its restore."""
-    crc = 0
-    for name in ARRAY_ORDER:
-        crc = _crc(arrays[name], crc)
-    return f"{crc:08x}"
+def array_crcs(arrays: dict[str, np.ndarray]) -> dict[str, int]:
+    return {name: _crc(a) for name, a in arrays.items()}
+
+
+def buffer_checksum(arrays: dict[str, np.ndarray], crcs: dict[str, int] | None = None) -> str:
+    """A checksum of the episodes' contents, oldest first (8 hex digits: the CRC-32 of the arrays' CRC-32s in a fixed
+    order): the same for a buffer before its snapshot and after its restore. `crcs` saves recomputing them."""
+    crcs = crcs or array_crcs({k: arrays[k] for k in ARRAY_ORDER})
+    return f"{zlib.crc32(struct.pack('<4I', *(crcs[k] for k in ARRAY_ORDER))):08x}"
 
 
 def _pad(n: int) -> int:
     return (-n) % ALIGN
 
 
-def write_snapshot(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.ndarray], fsync: bool = True) -> int:
-    """Write `meta` and `arrays` to `path` atomically; returns the bytes written."""
+def write_snapshot(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.ndarray], fsync: bool = True,
+                   crcs: dict[str, int] | None = None) -> int:
+    """Write `meta` and `arrays` to `path` atomically (`crcs`: the arrays' CRC-32s, when already computed); returns
+    the bytes written."""
     arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    crcs = crcs or array_crcs(arrays)
     entries, offset = [], 0
     for name, a in arrays.items():
         entries.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
-                        "nbytes": int(a.nbytes), "crc32": _crc(a)})
+                        "nbytes": int(a.nbytes), "crc32": crcs[name]})
         offset += a.nbytes + _pad(a.nbytes)
     header = json.dumps({"format": 1, "meta": meta, "arrays": entries}).encode()
     head = MAGIC + struct.pack("<Q", len(header)) + header
@@ -203,9 +208,10 @@ class Snapshotter:
             if marker == self._marker and not force:
                 return None
             meta["written_at"] = time.time()
-            checksum = buffer_checksum(arrays)
+            crcs = array_crcs(arrays)
+            checksum = buffer_checksum(arrays, crcs)
             meta["checksum"] = checksum
-            nbytes = write_snapshot(self.path, meta, arrays)
+            nbytes = write_snapshot(self.path, meta, arrays, crcs=crcs)
             t2 = time.monotonic()
             self._marker = marker
             self.last = SnapshotResult(int(arrays["actions"].shape[0]), nbytes, t1 - t0, t2 - t1, checksum)

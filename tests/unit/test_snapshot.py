@@ -127,3 +127,35 @@ def test_an_empty_buffer_snapshots_and_restores(tmp_path, tiny_spec):
     r = Snapshotter(svc, tmp_path / "s", 60.0, log=lambda _: None).snapshot_now(force=True)
     assert r.episodes == 0
     assert Snapshotter(_service(tiny_spec), tmp_path / "s", 60.0, log=lambda _: None).restore() == 0
+
+
+def _insert_into(buffer, seed, spec):
+    eps = make_episodes(1, spec.horizon, seed=seed)
+    buffer.insert(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
+
+
+@pytest.mark.parametrize("per_chunk", [1, 3], ids=["inserts-behind-the-copy", "inserts-outrun-the-copy"])
+def test_a_snapshot_taken_while_inserts_go_on_is_consistent(tiny_spec, monkeypatch, per_chunk):
+    """Inserts between the chunks of a snapshot's copy overwrite only episodes already copied, so the copy is the
+    state at the snapshot's start; inserts that outrun the copy make it start again holding inserts off."""
+    from replay_server.buffer import EpisodeBuffer
+
+    svc = _service(tiny_spec)
+    for i in range(11):  # a wrapped ring of 8
+        svc.insert(make_episodes(1, tiny_spec.horizon, seed=i))
+    at_start = svc.buffer.copy_episodes()
+    real, seeds = EpisodeBuffer.copy_range, iter(range(50, 80))
+
+    def copy_then_insert(self, dest, first, a, b):
+        real(self, dest, first, a, b)
+        for _ in range(per_chunk):  # inserts that arrive before the next chunk
+            _insert_into(self, next(seeds), tiny_spec)
+
+    monkeypatch.setattr(EpisodeBuffer, "copy_range", copy_then_insert)
+    meta, got = svc.snapshot_state(chunk_episodes=2)
+    if per_chunk == 1:
+        assert buffer_checksum(got) == buffer_checksum(at_start) and meta["episodes_inserted"] == 11
+    else:
+        monkeypatch.setattr(EpisodeBuffer, "copy_range", real)
+        assert buffer_checksum(got) == buffer_checksum(svc.buffer.copy_episodes())
+        assert meta["episodes_inserted"] == svc.buffer.episodes_inserted > 11
