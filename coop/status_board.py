@@ -116,6 +116,16 @@ class StatusBoard:
             self._metrics_cache = (mtime, rows[-1] if rows else {})
         return self._metrics_cache[1]
 
+    def _restarts(self, learner_values: dict[str, Any]) -> int | None:
+        """Component restarts by `coop train`: RUN_DIR/supervisor.json when the run directory is known (current even
+        while the learner is the one being restarted), else the learner's stats."""
+        if self.run_dir is not None and (self.run_dir / "supervisor.json").exists():
+            from common.runfiles import read_restarts
+
+            return read_restarts(self.run_dir)
+        v = finite_or_none(learner_values.get("restarts"))
+        return None if v is None else int(v)
+
     def snapshot(self, now: float | None = None) -> dict[str, Any]:
         """Everything shown, as plain JSON-able data (NaN -> None)."""
         now = time.monotonic() if now is None else now
@@ -169,6 +179,7 @@ class StatusBoard:
                 actors.append(av)
             out["actors"] = actors
             out["actors_alive"] = sum(1 for a in actors if a["alive"])
+            out["restarts"] = self._restarts(lv)
         return _json_clean(out)
 
 

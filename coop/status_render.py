@@ -50,6 +50,8 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
     if finite_or_none(lv.get("wall_time_s")) is not None:
         sec = int(lv["wall_time_s"])
         head += f"  wall {sec // 3600}:{sec % 3600 // 60:02d}:{sec % 60:02d}"
+    if snap.get("restarts") is not None:
+        head += f"  restarts {snap['restarts']}"
 
     def pairs(title: str, rows: list[tuple[str, str]]) -> Table:
         t = Table(title=title, title_justify="left", box=bx, show_header=False, padding=(0, 1))
@@ -88,8 +90,10 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             ("rejected", _f(rv.get("rejected"))),
             ("train success", _f(rv.get("train_success"), ".2f")),
             ("episodes via shm", _of(rv.get("episodes_via_shm"), rv.get("episode_messages"))),
-            ("stats age s", _f(rv.get("age_s"), ".1f")),
         ]
+        if rv.get("snapshots") is not None:  # snapshots on: how fresh the one on disk is
+            replay_rows.append(("snapshot age s", _f(rv.get("snapshot_age_s"), ".0f")))
+        replay_rows.append(("stats age s", _f(rv.get("age_s"), ".1f")))
     side = Table.grid(padding=(0, 3))
     side.add_row(pairs("learner", learner_rows), pairs("replay", replay_rows))
 

@@ -204,6 +204,7 @@ def test_kill9_learner_resumes_with_higher_versions_that_the_actors_follow(tmp_p
         assert "resuming from" in t.log("learner")
         snap = _status(t.run_dir)
         assert snap["actors"] and snap["actors"][0]["policy_version"] > lease  # the actor took the new weights
+        assert snap["restarts"] == 1
         assert t.wait(timeout=300) == 0, t.out()[-3000:]
         rows = t.rows()
         assert max(r["policy_version"] for r in rows) > versions_before
