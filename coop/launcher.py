@@ -3,8 +3,11 @@
 The replay server (or, with --two-process, the replay server + learner pair) listens on a free loopback port; the
 learner and actors connect to it as peers. The launcher waits for the learner to finish (it stops everyone with a
 Control message at the end of the budget), then gives the others a bounded grace period before SIGTERM / SIGKILL.
-Ctrl-C or SIGTERM to the launcher stops every child the same way. No process is left behind. An actor that dies is
-reported and the run goes on with the others; losing the replay server or the last actor ends the run with an error.
+Ctrl-C, SIGTERM or SIGHUP to the launcher stops every child the same way; if the launcher itself is killed, its
+children stop on their own (coop/lifeline.py). No process is left behind. A component that dies is restarted
+(`_Supervisor`, policy in coop/supervisor.py): an actor afresh, the replay server from its snapshot, the learner from
+its checkpoint; with --no-restart a dead actor is reported and the run goes on with the others, and losing the replay
+server or the last actor ends the run with an error (docs/design.md, "Faults and restarts").
 
 The learner's stdout and stderr come back through pipes into `coop.progress` (a live bar on a terminal, the
 learner's lines unchanged otherwise) and into logs/learner.log; the other children write to their own log files.

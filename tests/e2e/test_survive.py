@@ -271,3 +271,34 @@ def test_learner_without_a_replay_server_gives_up_after_replay_wait_s(tmp_path):
     assert "replay_wait_s" in out.stderr and "checkpointing and exiting" in out.stdout
     assert time.monotonic() - t0 < 60
     assert (run_dir / "checkpoints" / "latest.pt").exists()
+
+
+def test_a_stray_stop_does_not_end_the_run(tmp_path):
+    """A Control 'stop' from someone else than the learner ends the replay server and the actor with status 0 before
+    the learner has finished: `coop train` treats them as dead, restarts them, and the run reaches its budget."""
+    import tomllib
+
+    from common.config import ZenohConfig
+    from common.messages import Control, key_control
+    from common.transport import open_session
+
+    t = Train(tmp_path, *REACH, "--total-env-steps", "3000", "--eval-every", "3000", "--eval-episodes", "5",
+              "--snapshot", "on")
+    try:
+        wait_until(lambda: _updates(t) > 0, timeout=180, interval=0.2, what="training")
+        run_id = tomllib.loads((t.run_dir / "config.toml").read_text())["run"]["run_id"]
+        endpoint = (t.run_dir / "endpoint.txt").read_text().strip()
+        with open_session(ZenohConfig(connect=[endpoint])) as s:
+            pub = s.declare_publisher(key_control(run_id))
+            wait_until(lambda: pub.matching_status.matching, timeout=30, what="the components' control subscribers")
+            pub.put(Control("stop", "stray").encode())
+            pub.undeclare()
+        wait_until(lambda: "replay exited with 0 before the learner finished" in t.out(), timeout=60,
+                   what="the replay server's exit to be reported")
+        assert t.wait(timeout=300) == 0, t.out()[-3000:]
+        last = final_row(t.run_dir)
+        assert last["env_steps"] >= 3000 and last["restarts"] >= 2  # the replay server and the actor
+        assert "restored from snapshot" in t.log("replay")
+        assert processes_mentioning(str(t.run_dir)) == []
+    finally:
+        t.close()
