@@ -25,7 +25,7 @@ def _metrics_rows(run_dir):
     return len(p.read_text().splitlines()) - 1 if p.exists() else 0
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["sigint", "sigterm", "sighup"])
 def test_interrupt_stops_every_process_and_keeps_a_checkpoint(tmp_path, sig):
     run_dir = tmp_path / "run"
     proc = _start_train(run_dir, "--actors", "2")
