@@ -34,6 +34,7 @@ METRICS_COLUMNS = [
     "synergy_bonus_mean",
     "synergy_scale",
     "f_joint_loss",
+    "restarts",  # component restarts by `coop train` so far (RUN_DIR/supervisor.json)
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag
@@ -57,6 +58,7 @@ TB_TAGS = {
     "synergy_bonus_mean": "synergy/bonus_mean",
     "synergy_scale": "synergy/scale",
     "f_joint_loss": "losses/f_joint",
+    "restarts": "charts/restarts",
 }
 
 

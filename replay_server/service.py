@@ -20,6 +20,8 @@ from replay_server.buffer import EpisodeBuffer
 from replay_server.her import RewardFn
 from replay_server.rate_limiter import RateLimiter
 
+SNAPSHOT_CHUNK_EPISODES = 256  # episodes copied per hold of the insert lock during a snapshot
+
 
 class ReplayService:
     def __init__(
@@ -38,6 +40,9 @@ class ReplayService:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
+        # Taken by inserts (before _lock) and by a snapshot's copy, which so holds off inserts but never sampling.
+        self._insert_lock = threading.Lock()
+        self.stats_extras: list[Callable[[], dict]] = []  # more values for stats (e.g. the snapshotter's)
         self._closed = False
         self.inserted = 0  # transitions
         self.samples = 0  # sampled transitions
@@ -48,11 +53,12 @@ class ReplayService:
         self._on_flow_change = on_flow_change
         self._flow_state = True
         self.started = time.monotonic()
+        self._rate_base = (0, 0)  # (inserted, samples) when this server started: restored counts are not its rate
 
     # ------------------------------------------------------------------ inserting
     def insert(self, eps: Episodes) -> None:
         """Insert validated episodes; raises ValueError (nothing stored) if they do not fit this buffer."""
-        with self._cond:
+        with self._insert_lock, self._cond:
             self.buffer.check_shapes(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
             self.buffer.insert(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
             self.inserted += eps.n * self.buffer.horizon
@@ -135,18 +141,99 @@ class ReplayService:
             insert_allowed=self._insert_allowed_locked(),
         )
 
+    # ------------------------------------------------------------------ persistence (replay_server/snapshot.py)
+    def snapshot_state(self, chunk_episodes: int = SNAPSHOT_CHUNK_EPISODES) -> tuple[dict, dict[str, np.ndarray]]:
+        """A consistent copy of the stored episodes (oldest first) and of every counter: the buffer's, the rate
+        limiter's (inserted, samples), the sampler's RNG and the recent success/returns, as they were at the call.
+
+        Sampling never waits for it. Inserts wait for at most one chunk's memcpy (`chunk_episodes` episodes, 1.8 MB
+        of FetchPush): the episodes are copied oldest first, a chunk at a time under the insert lock, and a ring
+        overwrites its oldest episodes first, so the inserts in between land on slots already copied (or on empty
+        ones) and the copy stays the state of the call. Should inserts ever outrun the copy, the copy is redone
+        holding inserts off throughout."""
+        # The destination first, its fresh pages faulted in (a third of the cost at 1 M transitions), before the state
+        # is taken: the chunks must follow it closely, ahead of the inserts that overwrite the oldest episodes.
+        room = min(self.buffer.max_episodes, self.buffer.n_episodes + 1024)
+        spare = self.buffer.empty_copy(room)
+        for arr in spare.values():
+            for i in range(0, len(arr), chunk_episodes):  # in chunks: one long numpy call would hold the GIL
+                arr[i : i + chunk_episodes] = 0.0
+        with self._insert_lock:  # the state, and the first (oldest) chunk before any insert can overwrite it
+            meta = self._snapshot_meta()
+            n, first, e0 = self.buffer.n_episodes, self.buffer.first_slot, self.buffer.episodes_inserted
+            dest = {k: v[:n] for k, v in spare.items()} if n <= room else self.buffer.empty_copy(n)
+            self.buffer.copy_range(dest, first, 0, min(n, chunk_episodes))
+        for a in range(chunk_episodes, n, chunk_episodes):
+            b = min(n, a + chunk_episodes)
+            with self._insert_lock:
+                overwritten = max(0, n + self.buffer.episodes_inserted - e0 - self.buffer.max_episodes)
+                if overwritten > a:  # an insert reached episodes not yet copied
+                    meta = self._snapshot_meta()
+                    return meta, self.buffer.copy_episodes()
+                self.buffer.copy_range(dest, first, a, b)
+        return meta, dest
+
+    def _snapshot_meta(self) -> dict:
+        with self._lock:
+            return {
+                "inserted": self.inserted,
+                "samples": self.samples,
+                "rejected": self.rejected,
+                "episodes_inserted": self.buffer.episodes_inserted,
+                "next_slot": self.buffer.next_slot,
+                "rng": self._rng.bit_generator.state,
+                "success": list(self._success),
+                "returns": list(self._returns),
+                "spec": {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim,
+                         "act_dim": self.spec.act_dim, "horizon": self.spec.horizon},
+            }
+
+    def restore_state(self, meta: dict, arrays: dict[str, np.ndarray]) -> int:
+        """Load what `snapshot_state` gave (read back from disk); ValueError naming the field when it belongs to
+        another environment. Returns the episodes stored."""
+        want = {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim, "act_dim": self.spec.act_dim,
+                "horizon": self.spec.horizon}
+        for k, v in want.items():
+            if meta.get("spec", {}).get(k) != v:
+                raise ValueError(f"snapshot: spec.{k} is {meta.get('spec', {}).get(k)!r}, this run's is {v}")
+        with self._insert_lock, self._cond:
+            n = self.buffer.load_episodes(arrays, int(meta["episodes_inserted"]), int(meta.get("next_slot", 0)))
+            self.inserted = int(meta["inserted"])
+            self.samples = int(meta["samples"])
+            self.rejected = int(meta.get("rejected", 0))
+            self._success.extend(float(x) for x in meta.get("success", []))
+            self._returns.extend(float(x) for x in meta.get("returns", []))
+            if meta.get("rng"):
+                self._rng.bit_generator.state = meta["rng"]
+            self._flow_state = self._insert_allowed_locked()
+            self._rate_base = (self.inserted, self.samples)
+            self._cond.notify_all()
+        return n
+
+    def rng_state(self) -> dict:
+        with self._lock:
+            return self._rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        with self._lock:
+            self._rng.bit_generator.state = state
+
     def stats_values(self) -> dict:
         """Everything `coop status` shows about the replay server."""
         s = self.status()
         elapsed = max(1e-9, time.monotonic() - self.started)
+        extras: dict = {}
+        for fn in self.stats_extras:
+            extras.update(fn())
         return {
             **s.to_dict(),
             "bytes": self.buffer.nbytes,
             "capacity": self.buffer.max_episodes * self.buffer.horizon,
-            "insert_rate": self.inserted / elapsed,
-            "sample_rate": self.samples / elapsed,
+            "insert_rate": (s.env_steps - self._rate_base[0]) / elapsed,
+            "sample_rate": (s.samples - self._rate_base[1]) / elapsed,
             "last_reject_reason": self.last_reject_reason,
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
+            **extras,
         }
 
     def close(self) -> None:
