@@ -34,32 +34,35 @@ from common.messages import (
     key_weights,
 )
 from common.policy import EpisodeNoise, NumpyPolicy
+from common.rejections import Rejections, guarded
 from common.transport import via_shared_memory
 
 
 class WeightsSlot:
-    """Holds the newest decoded `Weights`; written by the Zenoh callback thread, read by the stepping loop."""
+    """Holds the newest decoded `Weights`; written by the Zenoh callback thread, read by the stepping loop.
+    `on_sample` never raises: a rejected message is counted by reason in `rejections`."""
 
-    def __init__(self, in_dim: int | None = None, out_dim: int | None = None) -> None:
+    def __init__(self, in_dim: int | None = None, out_dim: int | None = None, rejections: Rejections | None = None) -> None:
         self.in_dim, self.out_dim = in_dim, out_dim  # when given, weights of another shape are rejected
         self._latest: Weights | None = None
-        self.rejected = 0
+        self.rejections = rejections or Rejections("actor")
         self.received = 0
         self.via_shm = 0  # of those received, how many arrived in Zenoh shared memory
+        self.on_sample = guarded(self._on_sample, self.rejections, "weights")
 
-    def on_sample(self, sample: zenoh.Sample) -> None:
+    @property
+    def rejected(self) -> int:
+        return self.rejections.count("weights.")
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         if via_shared_memory(sample.payload):
             self.via_shm += 1
-        try:
-            w = Weights.decode(sample.payload.to_bytes())
-        except MessageError:
-            self.rejected += 1
-            return
+        w = Weights.decode(sample.payload.to_bytes())
         if (self.in_dim is not None and w.layers[0][0].shape[1] != self.in_dim) or (
             self.out_dim is not None and w.layers[-1][0].shape[0] != self.out_dim
         ):
-            self.rejected += 1  # a policy for another environment: acting with it would fail
-            return
+            # a policy for another environment: acting with it would fail
+            raise MessageError("layers: input or output size is not this environment's", reason="layers.mismatch")
         latest = self._latest
         if latest is None or w.policy_version > latest.policy_version:
             self._latest = w  # a single reference assignment: atomic under the GIL
@@ -83,7 +86,8 @@ class ActorProcess:
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
         self.spec = env_spec(self.envs[0])
         self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])
-        self.weights = WeightsSlot(self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim)
+        self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
+        self.weights = WeightsSlot(self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections)
         self.policy: NumpyPolicy | None = None
         self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
         self._flow_open.set()
@@ -99,31 +103,30 @@ class ActorProcess:
             key_episodes(run_id), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
         )
         self._stats_pub = session.declare_publisher(key_stats(run_id, "actor", self.ident))
+        rej = self.rejections
         self._subs = [
             session.declare_subscriber(key_weights(run_id), self.weights.on_sample),
-            session.declare_subscriber(key_stats(run_id, "replay"), self._on_replay_stats),
-            session.declare_subscriber(key_control(run_id), self._on_control),
-            session.liveliness().declare_subscriber(key_alive(run_id, "replay"), self._on_replay_alive, history=True),
+            session.declare_subscriber(key_stats(run_id, "replay"), guarded(self._on_replay_stats, rej, "replay_stats")),
+            session.declare_subscriber(key_control(run_id), guarded(self._on_control, rej, "control")),
+            session.liveliness().declare_subscriber(
+                key_alive(run_id, "replay"), guarded(self._on_replay_alive, rej, "liveliness"), history=True
+            ),
         ]
         self._token = session.liveliness().declare_token(key_alive(run_id, "actor", self.ident))
 
     # ------------------------------------------------------------------ callbacks
     def _on_replay_stats(self, sample: zenoh.Sample) -> None:
-        try:
-            allowed = bool(Stats.decode(sample.payload.to_bytes()).values.get("insert_allowed", True))
-        except MessageError:
-            return
+        allowed = Stats.decode(sample.payload.to_bytes()).values.get("insert_allowed", True)
+        if type(allowed) is not bool:  # the string "false" is no permission to insert, nor a refusal
+            raise MessageError(f"values: insert_allowed {allowed!r} is not a bool", reason="insert_allowed.type")
         if allowed:
             self._flow_open.set()
         else:
             self._flow_open.clear()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            if Control.decode(sample.payload.to_bytes()).command == "stop":
-                self.stop.set()
-        except MessageError:
-            pass
+        if Control.decode(sample.payload.to_bytes()).command == "stop":
+            self.stop.set()
 
     def _on_replay_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -224,6 +227,7 @@ class ActorProcess:
             "success": float(np.mean(self._success)) if self._success else float("nan"),
             "policy_version": self.policy.version if self.policy is not None else 0,
             "weights_rejected": self.weights.rejected,
+            **self.rejections.stats_values(),
             "weights_via_shm": self.weights.via_shm,
             "flow_waits": self.flow_waits,
             "insert_allowed": self._flow_open.is_set(),

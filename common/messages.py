@@ -3,14 +3,22 @@
 Messages are msgpack maps with a schema version ``v`` and a ``type``. Numpy arrays travel as raw bytes with dtype and
 shape and are decoded without a copy (``np.frombuffer``). Decoding validates everything a receiver relies on (types,
 dtypes, shapes that agree with each other, finite values, size limits) and raises `MessageError` with the reason, so a
-server can reject and count a bad message instead of crashing or corrupting its state.
+server can reject and count a bad message instead of crashing or corrupting its state. Decoders raise nothing but
+`MessageError`: whatever numpy, msgpack or Python raise on input the checks did not foresee is wrapped into one (reason
+``unexpected``), so a receiver needs one ``except`` clause. Each error carries a short stable `reason` code
+(``actions.range``, ``obs.shape``, ``msgpack``, ...) by which receivers count rejections.
+
+Checks here are the ones that hold for every run (structure, types, finiteness, sizes, sane counters); checks against
+one run's environment and configuration (dimensions, horizon, action bounds, magnitudes) live in `common.validation`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
@@ -18,10 +26,49 @@ import numpy as np
 SCHEMA_VERSION = 1
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 _ALLOWED_DTYPES = {"<f4", "<f8", "<i4", "<i8", "|u1", "|b1"}
+MAX_NDIM = 4  # our arrays have at most 3 dims
+MAX_ELEMENTS = 1 << 40  # product of an array's non-zero dims: numpy cannot build much bigger shapes even when empty
+MAX_POLICY_VERSION = 2**31 - 1  # 20 broadcasts a second for 3 years; anything above is no learner's counter
+MAX_ACTOR_ID = 2**16 - 1
+MAX_ABS_WEIGHT = 1e4  # a trained actor's weights are O(1); 1e4 keeps a 3-layer forward pass far from float32 overflow
+MAX_STATS_VALUES = 256
+MAX_TEXT = 1024  # longest string in stats values, names and control reasons
 
 
 class MessageError(ValueError):
-    """A message failed to decode or validate."""
+    """A message failed to decode or validate. `reason` is a short stable code (``obs.shape``, ``actions.range``,
+    ``msgpack``, ...) for counting rejections by reason; the text says what was wrong, naming the field."""
+
+    def __init__(self, message: str, reason: str = "malformed") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def _fail(name: str, kind: str, text: str) -> MessageError:
+    """A MessageError for field `name` (its reason: the top-level field name and the kind of failure)."""
+    top = name.split("[", 1)[0].split(".", 1)[0]
+    return MessageError(f"{name}: {text}", reason=f"{top}.{kind}")
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _only_message_errors(type_: str) -> Callable[[_F], _F]:
+    """Decorate a decoder so that nothing but MessageError leaves it."""
+
+    def wrap(fn: _F) -> _F:
+        @functools.wraps(fn)
+        def inner(*args: Any, **kwargs: Any) -> Any:
+            try:
+                return fn(*args, **kwargs)
+            except MessageError:
+                raise
+            except Exception as e:  # noqa: BLE001 - numpy / msgpack / Python on input no check foresaw
+                raise MessageError(f"{type_}: {type(e).__name__}: {e}", reason="unexpected") from None
+
+        return inner  # type: ignore[return-value]
+
+    return wrap
 
 
 # ---------------------------------------------------------------------------------------------------------- keys
@@ -79,24 +126,26 @@ def unpack_array(
     obj: Any, name: str, *, dtype: str | None = None, ndim: int | None = None, finite: bool = True
 ) -> np.ndarray:
     if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
-        raise MessageError(f"{name}: not an array record")
+        raise _fail(name, "malformed", "not an array record")
     dt, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if dt not in _ALLOWED_DTYPES:
-        raise MessageError(f"{name}: dtype {dt!r} not allowed")
+    if not isinstance(dt, str) or dt not in _ALLOWED_DTYPES:
+        raise _fail(name, "dtype", f"dtype {dt!r} not allowed")
     if dtype is not None and dt != dtype:
-        raise MessageError(f"{name}: dtype {dt} where {dtype} was expected")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
-        raise MessageError(f"{name}: bad shape {shape!r}")
+        raise _fail(name, "dtype", f"dtype {dt} where {dtype} was expected")
+    if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise _fail(name, "shape", f"bad shape {shape!r}")
+    if len(shape) > MAX_NDIM or math.prod(max(1, s) for s in shape) > MAX_ELEMENTS:
+        raise _fail(name, "shape", f"shape {shape} too large")
     if ndim is not None and len(shape) != ndim:
-        raise MessageError(f"{name}: {len(shape)} dims where {ndim} were expected")
+        raise _fail(name, "shape", f"{len(shape)} dims where {ndim} were expected")
     if not isinstance(data, bytes):
-        raise MessageError(f"{name}: data is not bytes")
+        raise _fail(name, "malformed", "data is not bytes")
     expected = math.prod(shape) * np.dtype(dt).itemsize
     if expected != len(data):
-        raise MessageError(f"{name}: {len(data)} bytes for shape {shape} of {dt} ({expected} expected)")
+        raise _fail(name, "shape", f"{len(data)} bytes for shape {shape} of {dt} ({expected} expected)")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
     if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
-        raise MessageError(f"{name}: non-finite values")
+        raise _fail(name, "non_finite", "non-finite values")
     return arr
 
 
@@ -105,27 +154,55 @@ def _encode(type_: str, body: dict[str, Any]) -> bytes:
 
 
 def _decode(payload: bytes | bytearray | memoryview, type_: str, max_bytes: int) -> dict[str, Any]:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError(f"payload of type {type(payload).__name__}, not bytes", reason="malformed")
     if len(payload) > max_bytes:
-        raise MessageError(f"message of {len(payload)} bytes exceeds the limit of {max_bytes}")
+        raise MessageError(f"message of {len(payload)} bytes exceeds the limit of {max_bytes}", reason="too_large")
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as e:  # msgpack raises several unrelated types on garbage
-        raise MessageError(f"not msgpack: {type(e).__name__}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - msgpack raises several unrelated types on garbage
+        raise MessageError(f"not msgpack: {type(e).__name__}: {e}", reason="msgpack") from None
     if not isinstance(obj, dict):
-        raise MessageError("message is not a map")
-    if obj.get("v") != SCHEMA_VERSION:
-        raise MessageError(f"schema version {obj.get('v')!r}, this build speaks {SCHEMA_VERSION}")
+        raise MessageError("message is not a map", reason="malformed")
+    v = obj.get("v")
+    if type(v) is not int or v != SCHEMA_VERSION:
+        raise MessageError(f"schema version {v!r}, this build speaks {SCHEMA_VERSION}", reason="schema_version")
     if obj.get("type") != type_:
-        raise MessageError(f"message type {obj.get('type')!r} where {type_!r} was expected")
+        raise MessageError(f"message type {obj.get('type')!r} where {type_!r} was expected", reason="message_type")
     return obj
 
 
 def _req(obj: dict, name: str, kind: type | tuple[type, ...]) -> Any:
+    """obj[name], which must be of `kind` (bools are not numbers here)."""
     if name not in obj:
-        raise MessageError(f"{name}: missing")
+        raise _fail(name, "missing", "missing")
     v = obj[name]
-    if not isinstance(v, kind) or (isinstance(v, bool) and kind in (int, float, (int, float))):
-        raise MessageError(f"{name}: expected {kind}, got {type(v).__name__}")
+    numeric = kind in (int, float, (int, float))
+    if not isinstance(v, kind) or (isinstance(v, bool) and numeric):
+        raise _fail(name, "type", f"expected {kind}, got {type(v).__name__}")
+    return v
+
+
+def _int_in(obj: dict, name: str, lo: int, hi: int) -> int:
+    v = _req(obj, name, int)
+    if not lo <= v <= hi:
+        raise _fail(name, "range", f"{v} not in [{lo}, {hi}]")
+    return v
+
+
+def _positive_finite(obj: dict, name: str) -> float:
+    v = float(_req(obj, name, (int, float)))
+    if not (math.isfinite(v) and v > 0):
+        raise _fail(name, "range", f"{v} must be finite and > 0")
+    return v
+
+
+def _text(obj: dict, name: str, default: str | None = None, limit: int = MAX_TEXT) -> str:
+    if default is not None and name not in obj:
+        return default
+    v = _req(obj, name, str)
+    if len(v) > limit:
+        raise _fail(name, "range", f"{len(v)} characters (at most {limit})")
     return v
 
 
@@ -169,10 +246,11 @@ class Episodes:
         )
 
     @classmethod
+    @_only_message_errors("episodes")
     def decode(cls, payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Episodes:
         o = _decode(payload, "episodes", max_bytes)
-        actor_id = _req(o, "actor_id", int)
-        version = _req(o, "policy_version", int)
+        actor_id = _int_in(o, "actor_id", 0, MAX_ACTOR_ID)
+        version = _int_in(o, "policy_version", 0, MAX_POLICY_VERSION)
         arr = {
             k: unpack_array(o.get(k), k, dtype="<f4", ndim=nd)
             for k, nd in (
@@ -186,7 +264,7 @@ class Episodes:
         }
         n, t = arr["actions"].shape[:2]
         if n < 1 or t < 1:
-            raise MessageError(f"actions: empty episodes (shape {arr['actions'].shape})")
+            raise _fail("actions", "shape", f"empty episodes (shape {arr['actions'].shape})")
         expect = {
             "obs": (n, t + 1),
             "achieved_goal": (n, t + 1),
@@ -196,9 +274,9 @@ class Episodes:
         }
         for k, lead in expect.items():
             if arr[k].shape[: len(lead)] != lead:
-                raise MessageError(f"{k}: shape {arr[k].shape} does not match {n} episodes of {t} steps")
+                raise _fail(k, "shape", f"shape {arr[k].shape} does not match {n} episodes of {t} steps")
         if arr["achieved_goal"].shape[2] != arr["desired_goal"].shape[2]:
-            raise MessageError("achieved_goal and desired_goal: goal dims differ")
+            raise _fail("desired_goal", "shape", "achieved_goal and desired_goal: goal dims differ")
         return cls(actor_id=actor_id, policy_version=version, **arr)
 
 
@@ -212,14 +290,11 @@ class BatchRequest:
         return _encode("batch_request", {"batch_size": self.batch_size, "n_batches": self.n_batches})
 
     @classmethod
+    @_only_message_errors("batch_request")
     def decode(cls, payload: bytes, max_batch: int = 65536, max_batches: int = 64) -> BatchRequest:
+        """`max_batch` and `max_batches` are the run's limits (the replay server passes its config's)."""
         o = _decode(payload, "batch_request", 4096)
-        bs, nb = _req(o, "batch_size", int), _req(o, "n_batches", int)
-        if not 1 <= bs <= max_batch:
-            raise MessageError(f"batch_size: {bs} not in [1, {max_batch}]")
-        if not 1 <= nb <= max_batches:
-            raise MessageError(f"n_batches: {nb} not in [1, {max_batches}]")
-        return cls(bs, nb)
+        return cls(_int_in(o, "batch_size", 1, max_batch), _int_in(o, "n_batches", 1, max_batches))
 
 
 BATCH_FIELDS = ("obs", "goal", "actions", "rewards", "next_obs")
@@ -242,12 +317,26 @@ class ReplayStatus:
 
     @classmethod
     def from_dict(cls, d: Any) -> ReplayStatus:
+        """Fields present are type-checked (counters: ints >= 0; train_success: a number; insert_allowed: a real bool);
+        fields absent keep their defaults; unknown keys are ignored (newer senders may add some)."""
         if not isinstance(d, dict):
-            raise MessageError("status: not a map")
-        try:
-            return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
-        except TypeError as e:
-            raise MessageError(f"status: {e}") from None
+            raise MessageError("status: not a map", reason="status.malformed")
+        out: dict[str, Any] = {}
+        for k in cls.__dataclass_fields__:
+            if k not in d:
+                continue
+            v = d[k]
+            if k == "insert_allowed":
+                if type(v) is not bool:
+                    raise MessageError(f"status.{k}: {v!r} is not a bool", reason="status.type")
+            elif k == "train_success":
+                if type(v) not in (int, float):
+                    raise MessageError(f"status.{k}: {v!r} is not a number", reason="status.type")
+                v = float(v)
+            elif type(v) is not int or v < 0:
+                raise MessageError(f"status.{k}: {v!r} is not a count", reason="status.type")
+            out[k] = v
+        return cls(**out)
 
 
 @dataclass
@@ -266,15 +355,18 @@ class Batches:
         return _encode("batches", {**body, "status": self.status.to_dict()})
 
     @classmethod
+    @_only_message_errors("batches")
     def decode(cls, payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Batches:
         o = _decode(payload, "batches", max_bytes)
         arr = {k: unpack_array(o.get(k), k, dtype="<f4") for k in BATCH_FIELDS}
         lead = arr["rewards"].shape
         if len(lead) != 2:
-            raise MessageError(f"rewards: shape {lead}, expected [n_batches, batch]")
+            raise _fail("rewards", "shape", f"shape {lead}, expected [n_batches, batch]")
         for k in BATCH_FIELDS:
             if arr[k].shape[:2] != lead or (k != "rewards" and arr[k].ndim != 3):
-                raise MessageError(f"{k}: shape {arr[k].shape} does not match rewards {lead}")
+                raise _fail(k, "shape", f"shape {arr[k].shape} does not match rewards {lead}")
+        if arr["obs"].shape[2] != arr["next_obs"].shape[2]:
+            raise _fail("next_obs", "shape", f"shape {arr['next_obs'].shape} does not match obs {arr['obs'].shape}")
         return cls(**arr, status=ReplayStatus.from_dict(o.get("status")))
 
 
@@ -313,34 +405,45 @@ class Weights:
         )
 
     @classmethod
+    @_only_message_errors("weights")
     def decode(cls, payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Weights:
+        """Besides structure: policy_version in [1, MAX_POLICY_VERSION], layer values within +-MAX_ABS_WEIGHT,
+        normaliser std > 0, max_action / clip_obs / clip_range finite and > 0 (all finite)."""
         o = _decode(payload, "weights", max_bytes)
+        version = _int_in(o, "policy_version", 1, MAX_POLICY_VERSION)
         raw_layers = _req(o, "layers", list)
         if not raw_layers:
-            raise MessageError("layers: empty")
+            raise _fail("layers", "shape", "empty")
+        if len(raw_layers) > 64:
+            raise _fail("layers", "shape", f"{len(raw_layers)} layers (at most 64)")
         layers = []
         prev_out = None
         for i, pair in enumerate(raw_layers):
             if not isinstance(pair, list) or len(pair) != 2:
-                raise MessageError(f"layers[{i}]: expected [W, b]")
+                raise _fail(f"layers[{i}]", "malformed", "expected [W, b]")
             w = unpack_array(pair[0], f"layers[{i}].W", dtype="<f4", ndim=2)
             b = unpack_array(pair[1], f"layers[{i}].b", dtype="<f4", ndim=1)
-            if b.shape[0] != w.shape[0] or (prev_out is not None and w.shape[1] != prev_out):
-                raise MessageError(f"layers[{i}]: shapes {w.shape}, {b.shape} do not chain")
+            if w.size == 0 or b.shape[0] != w.shape[0] or (prev_out is not None and w.shape[1] != prev_out):
+                raise _fail(f"layers[{i}]", "shape", f"shapes {w.shape}, {b.shape} do not chain")
+            if np.abs(w).max() > MAX_ABS_WEIGHT or np.abs(b).max() > MAX_ABS_WEIGHT:
+                raise _fail(f"layers[{i}]", "range", f"values beyond +-{MAX_ABS_WEIGHT:g}")
             prev_out = w.shape[0]
             layers.append((w, b))
         stats = {k: unpack_array(o.get(k), k, dtype="<f4", ndim=1) for k in ("obs_mean", "obs_std", "goal_mean", "goal_std")}
         if stats["obs_mean"].shape != stats["obs_std"].shape or stats["goal_mean"].shape != stats["goal_std"].shape:
-            raise MessageError("normaliser: mean and std shapes differ")
+            raise _fail("obs_std", "shape", "normaliser: mean and std shapes differ")
+        for k in ("obs_std", "goal_std"):
+            if stats[k].size and not (stats[k] > 0).all():
+                raise _fail(k, "range", "normaliser std must be > 0")
         if layers[0][0].shape[1] != stats["obs_mean"].shape[0] + stats["goal_mean"].shape[0]:
-            raise MessageError("layers[0]: input size does not match obs_dim + goal_dim")
+            raise _fail("layers[0]", "shape", "input size does not match obs_dim + goal_dim")
         return cls(
-            policy_version=_req(o, "policy_version", int),
+            policy_version=version,
             layers=layers,
             **stats,
-            max_action=float(_req(o, "max_action", (int, float))),
-            clip_obs=float(_req(o, "clip_obs", (int, float))),
-            clip_range=float(_req(o, "clip_range", (int, float))),
+            max_action=_positive_finite(o, "max_action"),
+            clip_obs=_positive_finite(o, "clip_obs"),
+            clip_range=_positive_finite(o, "clip_range"),
         )
 
 
@@ -357,12 +460,25 @@ class Stats:
         return _encode("stats", {"role": self.role, "ident": self.ident, "values": self.values})
 
     @classmethod
+    @_only_message_errors("stats")
     def decode(cls, payload: bytes) -> Stats:
+        """values: at most MAX_STATS_VALUES entries, string keys, scalar values (int, float, bool, None, or a string of
+        at most MAX_TEXT characters): what a status view can show, nothing nested."""
         o = _decode(payload, "stats", 1 << 20)
         values = _req(o, "values", dict)
-        if not all(isinstance(k, str) for k in values):
-            raise MessageError("values: keys must be strings")
-        return cls(role=_req(o, "role", str), ident=_req(o, "ident", str), values=values)
+        if len(values) > MAX_STATS_VALUES:
+            raise _fail("values", "range", f"{len(values)} entries (at most {MAX_STATS_VALUES})")
+        for k, v in values.items():
+            if not isinstance(k, str) or len(k) > 128:
+                raise _fail("values", "type", "keys must be strings of at most 128 characters")
+            if v is not None and type(v) not in (int, float, bool, str):
+                raise _fail("values", "type", f"{k}: {type(v).__name__} is not a scalar")
+            if type(v) is str and len(v) > MAX_TEXT:
+                raise _fail("values", "range", f"{k}: a string of {len(v)} characters")
+        return cls(role=_text(o, "role", limit=64), ident=_text(o, "ident", limit=64), values=values)
+
+
+CONTROL_COMMANDS = ("stop",)
 
 
 @dataclass
@@ -376,9 +492,10 @@ class Control:
         return _encode("control", {"command": self.command, "reason": self.reason})
 
     @classmethod
+    @_only_message_errors("control")
     def decode(cls, payload: bytes) -> Control:
         o = _decode(payload, "control", 4096)
         cmd = _req(o, "command", str)
-        if cmd not in ("stop",):
-            raise MessageError(f"command: unknown {cmd!r}")
-        return cls(cmd, str(o.get("reason", "")))
+        if cmd not in CONTROL_COMMANDS:
+            raise _fail("command", "unknown", f"unknown {cmd[:64]!r}")
+        return cls(cmd, _text(o, "reason", default=""))

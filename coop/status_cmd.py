@@ -78,15 +78,19 @@ class _Listener:
 
     def __init__(self, session, run_id: str | None, run_dir: str | None) -> None:
         from common.messages import key_alive_all, key_stats_all
+        from common.rejections import Rejections, guarded
 
         self.run_id, self.run_dir = run_id, run_dir
         self.boards: dict[str, StatusBoard] = {}
         self._lock = threading.Lock()
+        self.rejections = Rejections("status")
         stats_key = key_stats_all(run_id) if run_id else "coop/*/stats/**"
         alive_key = key_alive_all(run_id) if run_id else "coop/*/alive/*/*"
         self._subs = [
-            session.declare_subscriber(stats_key, self._on_stats),
-            session.liveliness().declare_subscriber(alive_key, self._on_alive, history=True),
+            session.declare_subscriber(stats_key, guarded(self._on_stats, self.rejections, "stats")),
+            session.liveliness().declare_subscriber(
+                alive_key, guarded(self._on_alive, self.rejections, "liveliness"), history=True
+            ),
         ]
 
     def board(self, run_id: str) -> StatusBoard:
@@ -96,15 +100,12 @@ class _Listener:
             return self.boards[run_id]
 
     def _on_stats(self, sample) -> None:
-        from common.messages import MessageError, Stats
+        from common.messages import Stats
 
         parsed = parse_key(str(sample.key_expr))
         if parsed is None:
             return
-        try:
-            st = Stats.decode(sample.payload.to_bytes())
-        except MessageError:
-            return
+        st = Stats.decode(sample.payload.to_bytes())
         run, _, role, ident = parsed
         self.board(run).on_stats(role, ident, st.values)
 

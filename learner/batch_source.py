@@ -13,6 +13,7 @@ from typing import Protocol
 import zenoh
 
 from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
+from common.rejections import Rejections
 from common.transport import via_shared_memory
 
 Batch = dict  # name -> np.ndarray [B, ...] for name in BATCH_FIELDS
@@ -53,11 +54,13 @@ class InProcessBatchSource:
 
 class ZenohBatchSource:
     """Keeps `prefetch` requests in flight to the replay server's queryable, so an update never waits on a round
-    trip; decoded batches wait in a bounded queue."""
+    trip; decoded batches wait in a bounded queue. A prefetch thread never dies of a reply: whatever is wrong with one
+    (undecodable, invalid, an error of ours handling it) is counted by reason in `rejections` and the thread asks
+    again."""
 
     def __init__(
         self, session: zenoh.Session, run_id: str, batch_size: int, batches_per_reply: int = 2, prefetch: int = 2,
-        query_timeout_s: float = 5.0,
+        query_timeout_s: float = 5.0, rejections: Rejections | None = None,
     ) -> None:
         self.session = session
         self.key = key_sample(run_id)
@@ -65,7 +68,8 @@ class ZenohBatchSource:
         self.query_timeout_s = query_timeout_s
         self._ready: queue.Queue = queue.Queue(maxsize=max(2, prefetch * batches_per_reply))
         self._stop = threading.Event()
-        self.bad_replies = 0
+        self.rejections = rejections or Rejections("learner")
+        self.refusals = 0  # error replies other than 'wait': the replay server rejected our request
         self.waits = 0  # 'wait' replies: the rate limiter held sampling back
         self.empty_waits = 0  # next_batch calls that found no batch ready (the learner waited for data)
         self.replies = 0
@@ -74,38 +78,57 @@ class ZenohBatchSource:
         for t in self._threads:
             t.start()
 
+    @property
+    def bad_replies(self) -> int:
+        return self.rejections.count("batches.")
+
     def _fetch(self) -> None:
         while not self._stop.is_set():
             got = False
             try:
                 replies = self.session.get(self.key, payload=self.request, timeout=self.query_timeout_s)
                 for reply in replies:
-                    if reply.ok is not None:
-                        got = True
-                        self.replies += 1
-                        if via_shared_memory(reply.ok.payload):
-                            self.replies_via_shm += 1
-                        try:
-                            parts = _split(Batches.decode(reply.ok.payload.to_bytes()))
-                        except MessageError:
-                            self.bad_replies += 1
-                            continue
-                        for part in parts:
-                            while not self._stop.is_set():
-                                try:
-                                    self._ready.put(part, timeout=0.2)
-                                    break
-                                except queue.Full:
-                                    continue
-                    else:
-                        got = True  # 'wait': the server already held the query for its rate-limit wait
-                        self.waits += 1
+                    got = True
+                    self._take(reply)
             except zenoh.ZError:
                 if self._stop.is_set():
                     return
+            except Exception as e:  # noqa: BLE001 - the thread must outlive any reply
+                self.rejections.reject("batches", "internal", f"{type(e).__name__}: {e}")
+                got = False
             if not got:
                 # No replay server answered (not up yet): back off instead of spinning.
                 self._stop.wait(0.05)
+
+    def _take(self, reply: zenoh.Reply) -> None:
+        """One reply: batches into the queue, a 'wait', or a refusal; a bad one is counted, never raised."""
+        if reply.ok is None:
+            text = _err_text(reply)
+            if text == "wait":  # the server already held the query for its rate-limit wait
+                self.waits += 1
+            else:
+                self.refusals += 1
+                self.rejections.reject("batch_request", "refused", f"the replay server answered {text[:300]!r}")
+            return
+        self.replies += 1
+        if via_shared_memory(reply.ok.payload):
+            self.replies_via_shm += 1
+        try:
+            parts = _split(self.check(Batches.decode(reply.ok.payload.to_bytes())))
+        except MessageError as e:
+            self.rejections.error("batches", e)
+            return
+        for part in parts:
+            while not self._stop.is_set():
+                try:
+                    self._ready.put(part, timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+
+    def check(self, batches: Batches) -> Batches:
+        """Validation of a decoded reply beyond its structure (none here; see `common.validation`)."""
+        return batches
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
         try:
@@ -121,3 +144,10 @@ class ZenohBatchSource:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=self.query_timeout_s + 1.0)
+
+
+def _err_text(reply: zenoh.Reply) -> str:
+    try:
+        return reply.err.payload.to_string()
+    except Exception:  # noqa: BLE001 - not UTF-8
+        return "<undecodable error reply>"

@@ -40,6 +40,7 @@ from common.messages import (
 )
 from common.normalizer import Normalizer, normalize
 from common.policy import NumpyPolicy
+from common.rejections import Rejections, guarded
 from common.threads import keep_freed_heap
 from learner.batch_source import BatchSource
 from learner.ddpg import DDPG
@@ -65,12 +66,14 @@ def resolve_device(name: str) -> torch.device:
 
 
 class ActorsAlive:
-    """Counts actors' liveliness tokens."""
+    """Counts actors' liveliness tokens (the callback never raises: a bad sample is counted in `rejections`)."""
 
-    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+    def __init__(self, session: zenoh.Session, run_id: str, rejections: Rejections | None = None) -> None:
         self._alive: set[str] = set()
         self._lock = threading.Lock()
-        self._sub = session.liveliness().declare_subscriber(key_alive_all(run_id, "actor"), self._on, history=True)
+        self.rejections = rejections or Rejections("learner")
+        on = guarded(self._on, self.rejections, "liveliness")
+        self._sub = session.liveliness().declare_subscriber(key_alive_all(run_id, "actor"), on, history=True)
 
     def _on(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -198,7 +201,9 @@ class Learner:
         self._weights_pub = session.declare_publisher(key_weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "learner"))
         self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
-        self.actors = ActorsAlive(session, run_id)
+        # What the learner turned away: batch replies (its source's), liveliness tokens.
+        self.rejections = getattr(source, "rejections", None) or Rejections("learner")
+        self.actors = ActorsAlive(session, run_id, self.rejections)
         self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes, self.run_cfg.seed + 10_000)
         self.metrics = MetricsWriter(self.run_dir)
 
@@ -383,6 +388,7 @@ class Learner:
         if hasattr(self.source, "replies_via_shm"):  # a ZenohBatchSource: how the batches travel
             values["batch_replies"] = self.source.replies
             values["batch_replies_via_shm"] = self.source.replies_via_shm
+        values.update(self.rejections.stats_values())
         self._stats_pub.put(Stats("learner", "0", values).encode())
 
     # ------------------------------------------------------------------ checkpoints

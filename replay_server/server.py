@@ -24,6 +24,7 @@ from common.messages import (
     key_sample,
     key_stats,
 )
+from common.rejections import guarded
 from common.transport import via_shared_memory
 from replay_server.service import ReplayService
 
@@ -37,15 +38,16 @@ class ReplayServer:
         self.service = service
         self.stats_every_s = stats_every_s
         self.stop_event = threading.Event()
-        self.bad_requests = 0
+        self.rejections = service.rejections
         self.episode_messages = 0
         self.episodes_via_shm = 0  # of those, how many arrived in Zenoh shared memory
         self._queries: queue.Queue = queue.Queue()
         self._stats_pub = session.declare_publisher(key_stats(run_id, "replay"), congestion_control=zenoh.CongestionControl.BLOCK)
         service._on_flow_change = lambda allowed: self.publish_stats()
-        self._sub = session.declare_subscriber(key_episodes(run_id), self._on_episodes)
+        # Every callback is guarded: a message that breaks one is counted, never raised into Zenoh's thread.
+        self._sub = session.declare_subscriber(key_episodes(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
         self._queryable = session.declare_queryable(key_sample(run_id), self._queries.put)
-        self._control = session.declare_subscriber(key_control(run_id), self._on_control)
+        self._control = session.declare_subscriber(key_control(run_id), guarded(self._on_control, self.rejections, "control"))
         self._token = session.liveliness().declare_token(key_alive(run_id, "replay"))
         self._worker = threading.Thread(target=self._serve_queries, name="replay-sample", daemon=True)
         self._worker.start()
@@ -56,29 +58,32 @@ class ReplayServer:
             self.episodes_via_shm += 1
         self.service.insert_payload(sample.payload.to_bytes())
 
+    @property
+    def bad_requests(self) -> int:
+        return self.rejections.count("batch_request.")
+
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            if Control.decode(sample.payload.to_bytes()).command == "stop":
-                self.stop_event.set()
-        except MessageError:
-            pass
+        if Control.decode(sample.payload.to_bytes()).command == "stop":
+            self.stop_event.set()
 
     def _serve_queries(self) -> None:
+        answer = guarded(self._answer, self.rejections, "batch_request")
+        drop = guarded(lambda q: q.drop(), self.rejections, "batch_request")
         while not self.stop_event.is_set():
             try:
                 query = self._queries.get(timeout=0.2)
             except queue.Empty:
                 continue
             try:
-                self._answer(query)
+                answer(query)
             finally:
-                query.drop()
+                drop(query)
 
     def _answer(self, query: zenoh.Query) -> None:
         try:
             req = BatchRequest.decode(query.payload.to_bytes() if query.payload is not None else b"")
         except MessageError as e:
-            self.bad_requests += 1
+            self.rejections.error("batch_request", e)
             query.reply_err(f"bad request: {e}")
             return
         batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S)

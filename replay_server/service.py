@@ -16,6 +16,7 @@ import numpy as np
 from common.config import ReplayConfig
 from common.envs import EnvSpec
 from common.messages import Batches, Episodes, MessageError, ReplayStatus
+from common.rejections import Rejections
 from replay_server.buffer import EpisodeBuffer
 from replay_server.her import RewardFn
 from replay_server.rate_limiter import RateLimiter
@@ -41,8 +42,7 @@ class ReplayService:
         self._closed = False
         self.inserted = 0  # transitions
         self.samples = 0  # sampled transitions
-        self.rejected = 0
-        self.last_reject_reason = ""
+        self.rejections = Rejections("replay")  # every message the replay server turned away, by reason
         self._success = deque(maxlen=100)
         self._returns = deque(maxlen=100)
         self._on_flow_change = on_flow_change
@@ -63,16 +63,28 @@ class ReplayService:
         self._emit_flow(flow)
 
     def insert_payload(self, payload: bytes) -> bool:
-        """Decode and insert one wire message. A bad message is rejected, counted and leaves the buffer untouched."""
+        """Decode and insert one wire message. A bad message is rejected, counted by reason and leaves the buffer
+        untouched; nothing raises."""
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
             self.insert(eps)
             return True
-        except (MessageError, ValueError) as e:
-            with self._lock:
-                self.rejected += 1
-                self.last_reject_reason = str(e)
-            return False
+        except MessageError as e:
+            self.rejections.error("episodes", e)
+        except ValueError as e:  # the buffer's shape check
+            self.rejections.reject("episodes", "shape", str(e))
+        except Exception as e:  # noqa: BLE001 - one message must not take the server down
+            self.rejections.reject("episodes", "internal", f"{type(e).__name__}: {e}")
+        return False
+
+    @property
+    def rejected(self) -> int:
+        """Messages rejected so far (all kinds: episodes, requests, control, ...)."""
+        return self.rejections.total
+
+    @property
+    def last_reject_reason(self) -> str:
+        return self.rejections.last
 
     # ------------------------------------------------------------------ sampling
     def sample(self, batch_size: int, n_batches: int = 1, timeout: float = 1.0) -> Batches | None:
@@ -145,7 +157,8 @@ class ReplayService:
             "capacity": self.buffer.max_episodes * self.buffer.horizon,
             "insert_rate": self.inserted / elapsed,
             "sample_rate": self.samples / elapsed,
-            "last_reject_reason": self.last_reject_reason,
+            "last_reject_reason": self.last_reject_reason[:500],
+            **self.rejections.stats_values(),
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
         }
 

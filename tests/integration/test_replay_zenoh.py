@@ -105,3 +105,66 @@ def test_rate_limiter_holds_learner_and_signals_actors(zenoh_pair, tiny_spec):
         sub.undeclare()
         source.close()
         server.close()
+
+
+def test_prefetch_threads_survive_bad_replies(zenoh_pair, tiny_spec):
+    """A queryable that answers garbage, a dtype numpy cannot read and a refusal before good batches: the learner's
+    prefetch thread counts each by reason and goes on to deliver the good ones."""
+    import itertools
+
+    import msgpack
+    import numpy as np
+
+    from common.messages import Batches, ReplayStatus, key_sample
+
+    hub, other, _ = zenoh_pair
+    good = Batches(*(np.zeros((1, 8, k), np.float32) for k in (4, 3, 2)), np.zeros((1, 8), np.float32),
+                   np.zeros((1, 8, 4), np.float32), ReplayStatus(env_steps=5)).encode()
+    bad_dtype = msgpack.unpackb(good, raw=False)
+    bad_dtype["obs"]["dtype"] = ["<f4"]
+    answers = itertools.cycle([b"\xc1junk", msgpack.packb(bad_dtype, use_bin_type=True), "refuse", good])
+
+    def on_query(query):
+        a = next(answers)
+        if a == "refuse":
+            query.reply_err("bad request: batch_size: 65536 not in [1, 256]")
+        else:
+            query.reply(query.key_expr, a)
+
+    qable = hub.declare_queryable(key_sample(RUN), on_query)
+    source = ZenohBatchSource(other, RUN, batch_size=8, batches_per_reply=1, prefetch=1)
+    try:
+        got = [source.next_batch(timeout=10.0) for _ in range(3)]
+        assert all(g is not None for g in got)
+        counts = source.rejections.counts()
+        assert counts["batches.msgpack"] >= 3 and counts["batches.obs.dtype"] >= 3
+        assert counts["batch_request.refused"] >= 3 and source.refusals >= 3
+        assert all(t.is_alive() for t in source._threads)
+    finally:
+        source.close()
+        qable.undeclare()
+
+
+def test_replay_server_survives_every_kind_of_junk(zenoh_pair, tiny_spec):
+    hub, other, _ = zenoh_pair
+    server, svc = _server(hub, tiny_spec)
+    try:
+        from common.messages import key_control, key_sample
+
+        pub = other.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        _wait_matched(pub)
+        for junk in (b"", b"\xc1", b"\x93\x01\x02", b"\x81\xa1v\x01"):
+            pub.put(junk)
+            other.put(key_control(RUN), junk)
+            list(other.get(key_sample(RUN), payload=junk, timeout=2.0))
+        wait_until(lambda: svc.rejected >= 12, what="every junk message counted")
+        assert svc.buffer.episodes_inserted == 0 and not server.stop_event.is_set()
+        assert server._worker.is_alive()
+        svc.insert(make_episodes(2, tiny_spec.horizon))
+        source = ZenohBatchSource(other, RUN, batch_size=4, batches_per_reply=1, prefetch=1)
+        try:
+            assert source.next_batch(timeout=10.0) is not None  # still serving
+        finally:
+            source.close()
+    finally:
+        server.close()

@@ -123,3 +123,90 @@ def test_keys_are_namespaced_by_run_id():
     for bad in ("", "a/b", "x*"):
         with pytest.raises(ValueError, match="run_id"):
             key_episodes(bad)
+
+
+# ------------------------------------------------------------------------------- nothing but MessageError escapes
+@pytest.mark.parametrize(
+    "array, reason",
+    [
+        ({"dtype": ["<f4"], "shape": [2, 6, 4], "data": b""}, "obs.dtype"),  # a list as dtype (was a TypeError)
+        ({"dtype": "<f4", "shape": [0, 2**62, 2**62], "data": b""}, "obs.shape"),  # numpy cannot build it
+        ({"dtype": "<f4", "shape": [1] * 40, "data": b"\0" * 4}, "obs.shape"),  # more dims than numpy allows
+        ({"dtype": "<f4", "shape": [True, 6, 4], "data": b"\0" * 96}, "obs.shape"),  # a bool is no dimension
+        ({"dtype": "<f4", "shape": "2x6x4", "data": b""}, "obs.shape"),
+        ({"dtype": "<f4", "shape": [2, 6, 4], "data": "text"}, "obs.malformed"),
+        ([1, 2, 3], "obs.malformed"),
+    ],
+)
+def test_arrays_numpy_cannot_build_are_message_errors(array, reason):
+    payload = _tamper(make_episodes(2, 5).encode(), obs=array)
+    with pytest.raises(MessageError) as info:
+        Episodes.decode(payload)
+    assert info.value.reason == reason
+
+
+def test_decoders_wrap_unexpected_errors():
+    for decode in (Episodes.decode, Weights.decode, Batches.decode, BatchRequest.decode, Stats.decode, Control.decode):
+        for payload in (None, 12, b"", b"\x93\x01\x02", msgpack.packb({"v": 1.0, "type": "x"})):
+            with pytest.raises(MessageError):
+                decode(payload)
+
+
+def test_sane_ids_and_versions():
+    p = make_episodes(1, 3).encode()
+    for field, value in (("actor_id", -1), ("actor_id", 2**20), ("policy_version", -5), ("policy_version", 2**62)):
+        with pytest.raises(MessageError, match=field) as info:
+            Episodes.decode(_tamper(p, **{field: value}))
+        assert info.value.reason == f"{field}.range"
+    with pytest.raises(MessageError, match="policy_version"):
+        Weights.decode(_tamper(_weights().encode(), policy_version=2**62))
+
+
+@pytest.mark.parametrize(
+    "changes, reason",
+    [
+        ({"obs_std": pack_array(np.zeros(4, np.float32))}, "obs_std.range"),
+        ({"goal_std": pack_array(-np.ones(3, np.float32))}, "goal_std.range"),
+        ({"clip_obs": float("inf")}, "clip_obs.range"),
+        ({"clip_range": 0.0}, "clip_range.range"),
+        ({"max_action": -1.0}, "max_action.range"),
+        ({"max_action": True}, "max_action.type"),
+    ],
+)
+def test_weights_normaliser_and_clips_must_be_positive_and_finite(changes, reason):
+    with pytest.raises(MessageError) as info:
+        Weights.decode(_tamper(_weights().encode(), **changes))
+    assert info.value.reason == reason
+
+
+def test_weights_values_are_bounded():
+    w = _weights()
+    w.layers[1] = (np.full_like(w.layers[1][0], 1e30), w.layers[1][1])
+    with pytest.raises(MessageError, match=r"layers\[1\]: values beyond"):
+        Weights.decode(w.encode())
+
+
+def test_replay_status_is_type_checked():
+    good = ReplayStatus(env_steps=3, insert_allowed=False).to_dict()
+    assert ReplayStatus.from_dict(good) == ReplayStatus(env_steps=3, insert_allowed=False)
+    for key, bad in (("insert_allowed", "false"), ("insert_allowed", 0), ("env_steps", 1.5), ("size", -1),
+                     ("rejected", True), ("train_success", "0.5"), ("samples", None)):
+        with pytest.raises(MessageError, match=key):
+            ReplayStatus.from_dict({**good, key: bad})
+
+
+def test_stats_values_are_flat_scalars():
+    ok = Stats("replay", "0", {"insert_allowed": False, "x": 1, "y": 2.5, "s": "text", "n": None})
+    assert Stats.decode(ok.encode()).values == ok.values
+    for values in ({"x": [1, 2]}, {"x": {"a": 1}}, {"x": b"bytes"}, {"x": "a" * 5000}, {f"k{i}": i for i in range(300)}):
+        with pytest.raises(MessageError, match="values"):
+            Stats.decode(Stats("replay", "0", values).encode())
+    with pytest.raises(MessageError, match="role"):
+        Stats.decode(_tamper(ok.encode(), role=7))
+
+
+def test_control_reason_is_a_short_string():
+    assert Control.decode(Control("stop", "budget reached").encode()).reason == "budget reached"
+    for reason in (7, ["x"], "r" * 2000):
+        with pytest.raises(MessageError, match="reason"):
+            Control.decode(_tamper(Control("stop").encode(), reason=reason))
