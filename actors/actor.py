@@ -20,7 +20,7 @@ from collections import deque
 import numpy as np
 import zenoh
 
-from common.envs import env_spec, make_env
+from common.envs import EnvSpec, env_spec, make_env
 from common.messages import (
     Control,
     Episodes,
@@ -36,14 +36,24 @@ from common.messages import (
 from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
 from common.transport import via_shared_memory
+from common.validation import check_weights
 
 
 class WeightsSlot:
     """Holds the newest decoded `Weights`; written by the Zenoh callback thread, read by the stepping loop.
-    `on_sample` never raises: a rejected message is counted by reason in `rejections`."""
+    `on_sample` never raises: a rejected message is counted by reason in `rejections`. With `spec`, weights are
+    validated against the run's environment (`common.validation.check_weights`: dimensions, max_action, no absurd
+    version jump); with only `in_dim` / `out_dim`, their shape is."""
 
-    def __init__(self, in_dim: int | None = None, out_dim: int | None = None, rejections: Rejections | None = None) -> None:
+    def __init__(
+        self,
+        in_dim: int | None = None,
+        out_dim: int | None = None,
+        rejections: Rejections | None = None,
+        spec: EnvSpec | None = None,
+    ) -> None:
         self.in_dim, self.out_dim = in_dim, out_dim  # when given, weights of another shape are rejected
+        self.spec = spec
         self._latest: Weights | None = None
         self.rejections = rejections or Rejections("actor")
         self.received = 0
@@ -58,12 +68,14 @@ class WeightsSlot:
         if via_shared_memory(sample.payload):
             self.via_shm += 1
         w = Weights.decode(sample.payload.to_bytes())
+        latest = self._latest
+        if self.spec is not None:
+            check_weights(w, self.spec, None if latest is None else latest.policy_version)
         if (self.in_dim is not None and w.layers[0][0].shape[1] != self.in_dim) or (
             self.out_dim is not None and w.layers[-1][0].shape[0] != self.out_dim
         ):
             # a policy for another environment: acting with it would fail
             raise MessageError("layers: input or output size is not this environment's", reason="layers.mismatch")
-        latest = self._latest
         if latest is None or w.policy_version > latest.policy_version:
             self._latest = w  # a single reference assignment: atomic under the GIL
         self.received += 1
@@ -87,7 +99,9 @@ class ActorProcess:
         self.spec = env_spec(self.envs[0])
         self.rng = np.random.default_rng([self.run_cfg.seed, self.cfg.actor_id])
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
-        self.weights = WeightsSlot(self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections)
+        self.weights = WeightsSlot(
+            self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections, spec=self.spec
+        )
         self.policy: NumpyPolicy | None = None
         self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
         self._flow_open.set()

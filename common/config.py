@@ -148,9 +148,23 @@ class ReplayConfig:
     batches_per_reply: int = _f(2, "Batches served per learner request.")
     stats_every_s: float = _f(1.0, "Seconds between replay stats and flow-control messages.")
     max_message_mb: float = _f(64.0, "Largest episode message accepted, in MiB.")
+    max_abs_value: float = _f(
+        1e4,
+        "Largest |value| accepted in observations, goals and rewards (episodes in, batches out). Legitimate values of "
+        "every supported task are far below the learner's clip_obs (200), so anything beyond 1e4 is a fault; 1e4 "
+        "leaves room for raw velocity features while keeping squared distances and the normaliser's sums far from "
+        "float32 overflow.",
+    )
+    max_version_lead: int = _f(
+        1000,
+        "How far an episode's policy_version may run ahead of the learner's latest reported version (the learner "
+        "reports once a second and publishes up to a few dozen versions a second); newer ones are rejected.",
+    )
 
     def validate(self) -> None:
-        _positive(self, "capacity", "batches_per_reply")
+        _positive(self, "capacity", "batches_per_reply", "max_abs_value", "max_message_mb")
+        if self.max_version_lead < 0:
+            raise ConfigError(f"max_version_lead: must be >= 0, got {self.max_version_lead}")
         if self.replay_k < 0:
             raise ConfigError(f"replay_k: must be >= 0, got {self.replay_k}")
         if self.samples_per_insert < 0 or self.samples_per_insert_tolerance < 0:

@@ -67,7 +67,10 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
             stats_thread.start()
             status_fn = service.status
         else:
-            source = ZenohBatchSource(session, run_id, lc.batch_size, cfgs["replay"].batches_per_reply, lc.prefetch)
+            source = ZenohBatchSource(
+                session, run_id, lc.batch_size, cfgs["replay"].batches_per_reply, lc.prefetch, spec=spec,
+                max_abs_value=cfgs["replay"].max_abs_value,
+            )
             status_fn = None
         learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
         try:

@@ -169,7 +169,19 @@ class StatusBoard:
                 actors.append(av)
             out["actors"] = actors
             out["actors_alive"] = sum(1 for a in actors if a["alive"])
+            out["rejections"] = rejections_by_component(comps)
         return _json_clean(out)
+
+
+def rejections_by_component(comps: dict[tuple[str, str], Component]) -> list[dict[str, Any]]:
+    """[{component, reason, count}] from every component's ``rejected.<message>.<reason>`` stats entries."""
+    rows = []
+    for (role, ident), c in sorted(comps.items(), key=lambda kv: (kv[0][0], _ident_order(kv[0][1]))):
+        name = role if role in ("learner", "replay") else f"{role} {ident}"
+        for key, n in sorted(c.values.items()):
+            if key.startswith("rejected.") and finite_or_none(n):
+                rows.append({"component": name, "reason": key[len("rejected."):], "count": int(n)})
+    return rows
 
 
 def _ident_order(ident: str) -> tuple[int, Any]:

@@ -118,4 +118,12 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             flow,
             _f(a.get("age_s"), ".1f"),
         )
-    return Group(Text(head, style="bold"), side, t_a)
+    parts = [Text(head, style="bold"), side, t_a]
+    if snap.get("rejections"):
+        t_r = Table(title="rejected messages", title_justify="left", box=bx, padding=(0, 1), pad_edge=False)
+        for col, just in (("component", "left"), ("message.reason", "left"), ("count", "right")):
+            t_r.add_column(col, justify=just, no_wrap=True)
+        for r in snap["rejections"]:
+            t_r.add_row(r["component"], r["reason"], _f(r["count"]))
+        parts.append(t_r)
+    return Group(*parts)

@@ -12,9 +12,11 @@ from typing import Protocol
 
 import zenoh
 
+from common.envs import EnvSpec
 from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
 from common.rejections import Rejections
 from common.transport import via_shared_memory
+from common.validation import check_batches
 
 Batch = dict  # name -> np.ndarray [B, ...] for name in BATCH_FIELDS
 
@@ -60,9 +62,13 @@ class ZenohBatchSource:
 
     def __init__(
         self, session: zenoh.Session, run_id: str, batch_size: int, batches_per_reply: int = 2, prefetch: int = 2,
-        query_timeout_s: float = 5.0, rejections: Rejections | None = None,
+        query_timeout_s: float = 5.0, rejections: Rejections | None = None, spec: EnvSpec | None = None,
+        max_abs_value: float = 1e4,
     ) -> None:
         self.session = session
+        # With `spec`, every reply is validated against the run (`common.validation.check_batches`).
+        self.spec, self.max_abs_value = spec, max_abs_value
+        self.batch_size, self.batches_per_reply = batch_size, batches_per_reply
         self.key = key_sample(run_id)
         self.request = BatchRequest(batch_size, batches_per_reply).encode()
         self.query_timeout_s = query_timeout_s
@@ -127,7 +133,9 @@ class ZenohBatchSource:
                     continue
 
     def check(self, batches: Batches) -> Batches:
-        """Validation of a decoded reply beyond its structure (none here; see `common.validation`)."""
+        """A decoded reply, validated against the run when the source knows its spec; raises MessageError."""
+        if self.spec is not None:
+            check_batches(batches, self.spec, self.batch_size, self.batches_per_reply, self.max_abs_value)
         return batches
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:

@@ -26,6 +26,7 @@ from common.messages import (
 )
 from common.rejections import guarded
 from common.transport import via_shared_memory
+from common.validation import reported_version
 from replay_server.service import ReplayService
 
 SAMPLE_WAIT_S = 0.5  # longest a query waits for the rate limiter before a 'wait' reply; learner get timeouts exceed it
@@ -48,6 +49,10 @@ class ReplayServer:
         self._sub = session.declare_subscriber(key_episodes(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
         self._queryable = session.declare_queryable(key_sample(run_id), self._queries.put)
         self._control = session.declare_subscriber(key_control(run_id), guarded(self._on_control, self.rejections, "control"))
+        # The learner's stats tell its newest policy version, the bound on the versions episodes may claim.
+        self._learner = session.declare_subscriber(
+            key_stats(run_id, "learner"), guarded(self._on_learner_stats, self.rejections, "learner_stats")
+        )
         self._token = session.liveliness().declare_token(key_alive(run_id, "replay"))
         self._worker = threading.Thread(target=self._serve_queries, name="replay-sample", daemon=True)
         self._worker.start()
@@ -65,6 +70,9 @@ class ReplayServer:
     def _on_control(self, sample: zenoh.Sample) -> None:
         if Control.decode(sample.payload.to_bytes()).command == "stop":
             self.stop_event.set()
+
+    def _on_learner_stats(self, sample: zenoh.Sample) -> None:
+        self.service.note_learner_version(reported_version(Stats.decode(sample.payload.to_bytes()).values))
 
     def _serve_queries(self) -> None:
         answer = guarded(self._answer, self.rejections, "batch_request")
@@ -113,7 +121,7 @@ class ReplayServer:
         self.stop_event.set()
         self.service.close()
         self._worker.join(timeout=2.0)
-        for entity in (self._sub, self._queryable, self._control, self._token, self._stats_pub):
+        for entity in (self._sub, self._queryable, self._control, self._learner, self._token, self._stats_pub):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001 - already gone when the session closed first

@@ -17,6 +17,7 @@ from common.config import ReplayConfig
 from common.envs import EnvSpec
 from common.messages import Batches, Episodes, MessageError, ReplayStatus
 from common.rejections import Rejections
+from common.validation import check_episodes
 from replay_server.buffer import EpisodeBuffer
 from replay_server.her import RewardFn
 from replay_server.rate_limiter import RateLimiter
@@ -43,6 +44,7 @@ class ReplayService:
         self.inserted = 0  # transitions
         self.samples = 0  # sampled transitions
         self.rejections = Rejections("replay")  # every message the replay server turned away, by reason
+        self.learner_version: int | None = None  # the newest policy_version the learner reported (None: not heard yet)
         self._success = deque(maxlen=100)
         self._returns = deque(maxlen=100)
         self._on_flow_change = on_flow_change
@@ -62,11 +64,28 @@ class ReplayService:
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
 
+    def note_learner_version(self, version: int) -> None:
+        """The learner reported `version` (its stats): episodes may not claim a policy much newer than that."""
+        with self._lock:
+            self.learner_version = version if self.learner_version is None else max(self.learner_version, version)
+
+    def check(self, eps: Episodes) -> None:
+        """Validation by meaning against this run (`common.validation.check_episodes`); raises MessageError."""
+        lv = self.learner_version
+        check_episodes(
+            eps,
+            self.spec,
+            self.cfg.max_abs_value,
+            max_episodes=self.buffer.max_episodes,
+            max_policy_version=None if lv is None else lv + self.cfg.max_version_lead,
+        )
+
     def insert_payload(self, payload: bytes) -> bool:
-        """Decode and insert one wire message. A bad message is rejected, counted by reason and leaves the buffer
-        untouched; nothing raises."""
+        """Decode, validate against the run and insert one wire message. A bad message is rejected, counted by reason
+        and leaves the buffer untouched; nothing raises."""
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
+            self.check(eps)
             self.insert(eps)
             return True
         except MessageError as e:
@@ -158,6 +177,7 @@ class ReplayService:
             "insert_rate": self.inserted / elapsed,
             "sample_rate": self.samples / elapsed,
             "last_reject_reason": self.last_reject_reason[:500],
+            "learner_version": self.learner_version,
             **self.rejections.stats_values(),
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
         }

@@ -16,7 +16,9 @@ RUN = "itest"
 
 
 def _server(session, spec, **cfg):
-    svc = ReplayService(spec, ReplayConfig(**{"min_size_to_sample": 1, "samples_per_insert": 0.0, **cfg}), sparse_reward())
+    # make_episodes encodes (episode, step) in goals of up to ~1e5: a wider magnitude bound than the default
+    cfg = {"min_size_to_sample": 1, "samples_per_insert": 0.0, "max_abs_value": 1e6, **cfg}
+    svc = ReplayService(spec, ReplayConfig(**cfg), sparse_reward())
     return ReplayServer(session, RUN, svc, stats_every_s=0.2), svc
 
 

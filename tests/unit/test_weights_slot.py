@@ -30,3 +30,21 @@ def test_keeps_the_newest_and_rejects_bad_or_foreign_weights():
     assert slot.latest.policy_version == 3 and slot.rejected == 3
     slot.on_sample(_sample(_weights(4)))
     assert slot.latest.policy_version == 4
+
+
+def test_with_the_run_spec_rejects_other_max_action_and_absurd_version_jumps():
+    from common.envs import EnvSpec
+    from common.validation import MAX_VERSION_JUMP
+
+    slot = WeightsSlot(spec=EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, horizon=5, max_action=1.0))
+    slot.on_sample(_sample(_weights(3)))
+    w = _weights(4)
+    w.max_action = 2.0
+    slot.on_sample(_sample(w))
+    slot.on_sample(_sample(_weights(3 + MAX_VERSION_JUMP + 1)))  # would freeze the actor on it: later ones ignored
+    slot.on_sample(_sample(_weights(2**62)))
+    assert slot.latest.policy_version == 3
+    assert slot.rejections.counts() == {"weights.max_action.mismatch": 1, "weights.policy_version.ahead": 1,
+                                        "weights.policy_version.range": 1}
+    slot.on_sample(_sample(_weights(4)))
+    assert slot.latest.policy_version == 4

@@ -1,0 +1,116 @@
+"""Validation by meaning: does a decoded message make sense for *this* run?
+
+`common.messages` checks what holds for every run (structure, types, finiteness, sizes). The functions here check a
+decoded message against the run's environment (`EnvSpec`: dimensions, horizon, action bound) and configuration
+(magnitudes, batch sizes, policy versions). They are pure, raise `MessageError` with a reason code naming the field
+(``<field>.mismatch`` for a disagreement with the run, ``<field>.range`` for a value out of bounds, ``<field>.ahead``
+for a version from the future) and leave the message untouched; the receiver counts the rejection and drops it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.envs import EnvSpec
+from common.messages import MAX_POLICY_VERSION, Batches, Episodes, MessageError, Weights
+
+ACTION_TOLERANCE = 1e-5  # relative: actors clip to max_action in float32, so a legal action exceeds it by rounding only
+MAX_VERSION_JUMP = 10_000  # one broadcast moves the version by 1; an actor that has weights never sees a jump this big
+
+
+def _err(field: str, kind: str, text: str) -> MessageError:
+    return MessageError(f"{field}: {text}", reason=f"{field}.{kind}")
+
+
+def _within(a: np.ndarray, bound: float, field: str, what: str) -> None:
+    if a.size:
+        peak = float(np.abs(a).max())
+        if peak > bound:
+            raise _err(field, "range", f"|value| up to {peak:.3g} beyond {what} {bound:g}")
+
+
+def _dims(arrays: dict[str, np.ndarray], want: dict[str, tuple[int, ...]]) -> None:
+    for name, shape in want.items():
+        got = tuple(arrays[name].shape)
+        if got != shape:
+            raise _err(name, "mismatch", f"shape {got} where this run's {shape} was expected")
+
+
+def check_episodes(
+    eps: Episodes,
+    spec: EnvSpec,
+    max_abs_value: float,
+    max_episodes: int | None = None,
+    max_policy_version: int | None = None,
+) -> None:
+    """Episodes of this run: its horizon and dimensions; actions within +-max_action (relative tolerance
+    ACTION_TOLERANCE); observations and goals within +-max_abs_value; success in [0, 1]; returns within
+    +-max_abs_value * horizon; at most `max_episodes` episodes; policy_version at most `max_policy_version`."""
+    n, t = eps.n, spec.horizon
+    _dims(
+        {"obs": eps.obs, "achieved_goal": eps.achieved_goal, "desired_goal": eps.desired_goal, "actions": eps.actions},
+        {
+            "actions": (n, t, spec.act_dim),
+            "obs": (n, t + 1, spec.obs_dim),
+            "achieved_goal": (n, t + 1, spec.goal_dim),
+            "desired_goal": (n, t, spec.goal_dim),
+        },
+    )
+    if max_episodes is not None and n > max_episodes:
+        raise _err("actions", "range", f"{n} episodes in one message, more than the buffer holds ({max_episodes})")
+    _within(eps.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
+    for name in ("obs", "achieved_goal", "desired_goal"):
+        _within(getattr(eps, name), max_abs_value, name, "max_abs_value")
+    if eps.success.size and not ((eps.success >= 0) & (eps.success <= 1)).all():
+        raise _err("success", "range", "values outside [0, 1]")
+    _within(eps.ep_return, max_abs_value * t, "ep_return", "max_abs_value x horizon")
+    if max_policy_version is not None and eps.policy_version > max_policy_version:
+        raise _err(
+            "policy_version", "ahead", f"{eps.policy_version} is newer than the learner's latest ({max_policy_version})"
+        )
+
+
+def check_weights(w: Weights, spec: EnvSpec, latest_version: int | None = None) -> None:
+    """Weights for this run's environment: input obs_dim + goal_dim, output act_dim, normaliser sizes, max_action
+    equal to the environment's; policy_version not more than MAX_VERSION_JUMP ahead of `latest_version` (the
+    receiver's current one, when it has one)."""
+    in_dim, out_dim = w.layers[0][0].shape[1], w.layers[-1][0].shape[0]
+    if in_dim != spec.obs_dim + spec.goal_dim or out_dim != spec.act_dim:
+        raise _err("layers", "mismatch", f"a {in_dim} -> {out_dim} policy; this run's is "
+                   f"{spec.obs_dim + spec.goal_dim} -> {spec.act_dim}")
+    if w.obs_mean.shape != (spec.obs_dim,) or w.goal_mean.shape != (spec.goal_dim,):
+        raise _err("obs_mean", "mismatch", f"normaliser sizes {w.obs_mean.shape}, {w.goal_mean.shape}")
+    if not math.isclose(w.max_action, spec.max_action, rel_tol=1e-6):
+        raise _err("max_action", "mismatch", f"{w.max_action:g} where the environment's is {spec.max_action:g}")
+    if latest_version is not None and w.policy_version > latest_version + MAX_VERSION_JUMP:
+        raise _err("policy_version", "ahead", f"{w.policy_version} jumps more than {MAX_VERSION_JUMP} past "
+                   f"{latest_version}")
+
+
+def check_batches(b: Batches, spec: EnvSpec, batch_size: int, n_batches: int, max_abs_value: float) -> None:
+    """What the learner asked for: `n_batches` x `batch_size` rows of this run's dimensions; observations and goals
+    within +-max_abs_value, actions within +-max_action, rewards within +-max_abs_value."""
+    lead = (n_batches, batch_size)
+    _dims(
+        {"obs": b.obs, "goal": b.goal, "actions": b.actions, "rewards": b.rewards, "next_obs": b.next_obs},
+        {
+            "obs": (*lead, spec.obs_dim),
+            "goal": (*lead, spec.goal_dim),
+            "actions": (*lead, spec.act_dim),
+            "rewards": lead,
+            "next_obs": (*lead, spec.obs_dim),
+        },
+    )
+    for name in ("obs", "goal", "next_obs", "rewards"):
+        _within(getattr(b, name), max_abs_value, name, "max_abs_value")
+    _within(b.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
+
+
+def reported_version(values: dict) -> int:
+    """The `policy_version` of a learner's stats: an int in [0, MAX_POLICY_VERSION]."""
+    v = values.get("policy_version")
+    if type(v) is not int or not 0 <= v <= MAX_POLICY_VERSION:
+        raise _err("policy_version", "range", f"{v!r} is not a policy version")
+    return v
