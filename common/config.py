@@ -146,6 +146,16 @@ class ReplayConfig:
         500.0, "Allowed drift from the target ratio, in inserted transitions' worth of samples."
     )
     batches_per_reply: int = _f(2, "Batches served per learner request.")
+    max_batch_size: int = _f(
+        0, "Largest batch_size a request may ask for; bigger requests are rejected, not served (0: the run's learner "
+        "batch_size)."
+    )
+    max_batches_per_request: int = _f(
+        0, "Most batches one request may ask for; more are rejected, not served (0: batches_per_reply)."
+    )
+    max_pending_requests: int = _f(
+        0, "Requests queued at most; further ones are refused as busy (0: twice the run's learner prefetch)."
+    )
     stats_every_s: float = _f(1.0, "Seconds between replay stats and flow-control messages.")
     max_message_mb: float = _f(64.0, "Largest episode message accepted, in MiB.")
     max_abs_value: float = _f(
@@ -165,6 +175,9 @@ class ReplayConfig:
         _positive(self, "capacity", "batches_per_reply", "max_abs_value", "max_message_mb")
         if self.max_version_lead < 0:
             raise ConfigError(f"max_version_lead: must be >= 0, got {self.max_version_lead}")
+        for n in ("max_batch_size", "max_batches_per_request", "max_pending_requests"):
+            if getattr(self, n) < 0:
+                raise ConfigError(f"{n}: must be >= 0 (0: from the learner's config), got {getattr(self, n)}")
         if self.replay_k < 0:
             raise ConfigError(f"replay_k: must be >= 0, got {self.replay_k}")
         if self.samples_per_insert < 0 or self.samples_per_insert_tolerance < 0:
@@ -309,8 +322,36 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
         cfg = cls(**values)
         cfg.validate()
         out[sec] = cfg
+    _derive_request_limits(out, flat)
     _validate_across(out)
     return out
+
+
+def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:
+    """The replay server's per-request limits left at 0 come from the run's learner config (its section when resolved
+    here, else the TOML's keys, else the defaults): the learner's requests are the only ones it has to serve."""
+    rc = cfgs.get("replay")
+    if rc is None:
+        return
+    lc = cfgs.get("learner")
+    defaults = LearnerConfig()
+
+    def learner(name: str) -> int:
+        if lc is not None:
+            return getattr(lc, name)
+        return _coerce(name, flat[name], int) if name in flat else getattr(defaults, name)
+
+    if rc.max_batch_size == 0:
+        rc.max_batch_size = learner("batch_size")
+    if rc.max_batches_per_request == 0:
+        rc.max_batches_per_request = rc.batches_per_reply
+    if rc.max_pending_requests == 0:
+        rc.max_pending_requests = 2 * learner("prefetch")
+    if lc is not None and lc.batch_size > rc.max_batch_size:
+        raise ConfigError(
+            f"max_batch_size: {rc.max_batch_size} is below batch_size {lc.batch_size}: the replay server would refuse "
+            "every request of the learner"
+        )
 
 
 def _validate_across(cfgs: dict[str, Any]) -> None:

@@ -115,6 +115,7 @@ class ZenohBatchSource:
             else:
                 self.refusals += 1
                 self.rejections.reject("batch_request", "refused", f"the replay server answered {text[:300]!r}")
+                self._stop.wait(0.05)  # a refusal comes at once: do not spin on it
             return
         self.replies += 1
         if via_shared_memory(reply.ok.payload):

@@ -42,12 +42,16 @@ class ReplayServer:
         self.rejections = service.rejections
         self.episode_messages = 0
         self.episodes_via_shm = 0  # of those, how many arrived in Zenoh shared memory
-        self._queries: queue.Queue = queue.Queue()
+        cfg = service.cfg
+        # Bounded work per request: the run's learner asks for at most this; bigger requests are refused unserved.
+        self.max_batch = cfg.max_batch_size or 65536
+        self.max_batches = cfg.max_batches_per_request or cfg.batches_per_reply
+        self._queries: queue.Queue = queue.Queue(maxsize=cfg.max_pending_requests or 16)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "replay"), congestion_control=zenoh.CongestionControl.BLOCK)
         service._on_flow_change = lambda allowed: self.publish_stats()
         # Every callback is guarded: a message that breaks one is counted, never raised into Zenoh's thread.
         self._sub = session.declare_subscriber(key_episodes(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
-        self._queryable = session.declare_queryable(key_sample(run_id), self._queries.put)
+        self._queryable = session.declare_queryable(key_sample(run_id), guarded(self._on_query, self.rejections, "batch_request"))
         self._control = session.declare_subscriber(key_control(run_id), guarded(self._on_control, self.rejections, "control"))
         # The learner's stats tell its newest policy version, the bound on the versions episodes may claim.
         self._learner = session.declare_subscriber(
@@ -74,6 +78,16 @@ class ReplayServer:
     def _on_learner_stats(self, sample: zenoh.Sample) -> None:
         self.service.note_learner_version(reported_version(Stats.decode(sample.payload.to_bytes()).values))
 
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            self._queries.put_nowait(query)
+        except queue.Full:  # more requests in flight than the learner ever keeps: refuse, unserved
+            try:
+                self.rejections.reject("batch_request", "busy", f"more than {self._queries.maxsize} requests pending")
+                query.reply_err("busy")
+            finally:
+                query.drop()
+
     def _serve_queries(self) -> None:
         answer = guarded(self._answer, self.rejections, "batch_request")
         drop = guarded(lambda q: q.drop(), self.rejections, "batch_request")
@@ -89,7 +103,9 @@ class ReplayServer:
 
     def _answer(self, query: zenoh.Query) -> None:
         try:
-            req = BatchRequest.decode(query.payload.to_bytes() if query.payload is not None else b"")
+            req = BatchRequest.decode(
+                query.payload.to_bytes() if query.payload is not None else b"", self.max_batch, self.max_batches
+            )
         except MessageError as e:
             self.rejections.error("batch_request", e)
             query.reply_err(f"bad request: {e}")

@@ -170,3 +170,22 @@ def test_replay_server_survives_every_kind_of_junk(zenoh_pair, tiny_spec):
             source.close()
     finally:
         server.close()
+
+
+def test_requests_beyond_the_runs_limits_are_refused_unserved_and_uncounted(zenoh_pair, tiny_spec):
+    from common.messages import BatchRequest, key_sample
+
+    hub, other, _ = zenoh_pair
+    server, svc = _server(hub, tiny_spec, max_batch_size=32, max_batches_per_request=2)
+    svc.insert(make_episodes(5, tiny_spec.horizon))
+    try:
+        for req in (BatchRequest(65536, 64), BatchRequest(33, 1), BatchRequest(32, 3)):
+            replies = list(other.get(key_sample(RUN), payload=req.encode(), timeout=5.0))
+            assert len(replies) == 1 and replies[0].ok is None
+            assert replies[0].err.payload.to_string().startswith("bad request")
+        assert svc.samples == 0  # the rate limiter never saw them
+        assert svc.rejections.counts() == {"batch_request.batch_size.range": 2, "batch_request.n_batches.range": 1}
+        replies = list(other.get(key_sample(RUN), payload=BatchRequest(32, 2).encode(), timeout=5.0))
+        assert replies[0].ok is not None and svc.samples == 64
+    finally:
+        server.close()

@@ -84,3 +84,15 @@ def test_deploy_configs_resolve():
     assert paths
     for path in paths:
         resolve(COMPONENT_SECTIONS["train"], None, load_toml(path))
+
+
+def test_replay_request_limits_come_from_the_learner_config():
+    both = resolve(["replay", "learner"], None, {"learner": {"batch_size": 512, "prefetch": 3}, "replay": {"batches_per_reply": 4}})
+    rc = both["replay"]
+    assert (rc.max_batch_size, rc.max_batches_per_request, rc.max_pending_requests) == (512, 4, 6)
+    # the replay process alone reads them from the run's TOML (coop train passes it config.toml)
+    alone = resolve(["replay"], None, {"learner": {"batch_size": 128}})["replay"]
+    assert alone.max_batch_size == 128 and alone.max_pending_requests == 8
+    assert resolve(["replay"], None, {})["replay"].max_batch_size == 256  # the learner's default
+    with pytest.raises(ConfigError, match="max_batch_size"):
+        resolve(["replay", "learner"], None, {"learner": {"batch_size": 512}, "replay": {"max_batch_size": 256}})
