@@ -84,6 +84,11 @@ class EnvConfig:
 class ZenohConfig:
     """How this process joins the Zenoh network."""
 
+    zenoh_config: str = _f(
+        "",
+        "A Zenoh configuration file in Zenoh's own JSON5 format (authentication, TLS, access control, ...), merged "
+        "under the flags: flags given with a non-default value win, defaults fill only what the file leaves unset.",
+    )
     mode: str = _f("peer", "Zenoh mode: peer, client or router.")
     connect: list = _f([], "Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).", action="append")
     listen: list = _f([], "Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).", action="append")
@@ -101,6 +106,8 @@ class ZenohConfig:
         for ep in list(self.connect) + list(self.listen):
             if "/" not in ep:
                 raise ConfigError(f"connect/listen: endpoint {ep!r} must look like tcp/HOST:PORT")
+        if self.zenoh_config and not Path(self.zenoh_config).is_file():
+            raise ConfigError(f"zenoh_config: no file {self.zenoh_config}")
 
 
 @dataclass

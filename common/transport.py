@@ -2,6 +2,11 @@
 
 `open_session(cfg)` returns a context manager; every session is closed on exit, so no process is kept alive by a
 forgotten session. Multicast scouting is off unless asked for: components find each other through explicit endpoints.
+
+`ZenohConfig.zenoh_config` names a Zenoh configuration file (Zenoh's JSON5: authentication, TLS, access control)
+that is merged *under* the flags: a flag given with a non-default value (`--mode client`, `--connect ...`,
+`--listen ...`, `--multicast-scouting`, `--no-shared-memory`) replaces the file's setting; a flag left at its default
+only fills in what the file does not set.
 """
 
 from __future__ import annotations
@@ -18,26 +23,58 @@ import zenoh
 from common.config import ZenohConfig
 
 
-def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(cfg.mode))
+def load_zenoh_file(path: str) -> zenoh.Config:
+    """A Zenoh configuration file; ValueError naming the file when it is missing or not a valid configuration."""
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as e:
+        raise ValueError(f"zenoh_config: {path}: {str(e).split(' at /')[0].strip()}") from None
+
+
+CLIENT_CONNECT_TIMEOUT_S = 120.0  # a client's open waits this long for its router, then fails (a peer retries for good)
+
+
+def zenoh_config(cfg: ZenohConfig, client_connect_timeout_s: float = CLIENT_CONNECT_TIMEOUT_S) -> zenoh.Config:
+    """The session configuration: `cfg.zenoh_config`'s file (if any) with the flags merged over it."""
+    defaults = ZenohConfig()
+    conf = load_zenoh_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+
+    def unset(key: str) -> bool:
+        return not cfg.zenoh_config or conf.get_json(key) == "null"
+
+    if cfg.mode != defaults.mode or unset("mode"):
+        conf.insert_json5("mode", json.dumps(cfg.mode))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    if cfg.multicast_scouting != defaults.multicast_scouting or unset("scouting/multicast/enabled"):
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     # Same-host payloads above transport_optimization's threshold (3 KB) go through a shared-memory pool (16 MiB):
     # a 0.5 MB weights message costs its publisher and each subscriber ~0.6x the CPU (docs/performance.md).
-    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(cfg.shared_memory)))
-    # Keep retrying the connect endpoints instead of failing when a component starts before its peer.
-    conf.insert_json5("connect/timeout_ms", "-1")
-    conf.insert_json5("connect/exit_on_failure", "false")
+    if cfg.shared_memory != defaults.shared_memory or not cfg.zenoh_config:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(cfg.shared_memory)))
+    # A peer keeps retrying its connect endpoints instead of failing when it starts before them. A client cannot work
+    # without its router, and its open blocks until connected: it gives up after a bounded time (wrong credentials or
+    # a dead router must not hang a process for good).
+    client = json.loads(conf.get_json("mode")) == "client"
+    if unset("connect/timeout_ms"):
+        conf.insert_json5("connect/timeout_ms", str(int(client_connect_timeout_s * 1000)) if client else "-1")
+    if unset("connect/exit_on_failure"):
+        conf.insert_json5("connect/exit_on_failure", "true" if client else "false")
     return conf
 
 
 @contextlib.contextmanager
-def open_session(cfg: ZenohConfig) -> Iterator[zenoh.Session]:
-    session = zenoh.open(zenoh_config(cfg))
+def open_session(cfg: ZenohConfig, client_connect_timeout_s: float = CLIENT_CONNECT_TIMEOUT_S) -> Iterator[zenoh.Session]:
+    """A Zenoh session for `cfg`, closed on exit. RuntimeError (with Zenoh's reason) when it cannot be opened: a
+    client that found no router it may join (none up, or credentials refused) within `client_connect_timeout_s`."""
+    conf = zenoh_config(cfg, client_connect_timeout_s)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as e:
+        where = ", ".join(cfg.connect) or cfg.zenoh_config or "the configured endpoints"
+        raise RuntimeError(f"zenoh: could not open a session ({where}): {str(e).split(' at /')[0].strip()}") from None
     try:
         yield session
     finally:

@@ -101,9 +101,9 @@ def run_actor(cfgs: dict, run_id: str, stop: threading.Event) -> None:
 def run_router(cfgs: dict, stop: threading.Event) -> None:
     z = cfgs["zenoh"]
     z.mode = "router"
-    if not z.listen:
+    if not z.listen and not z.zenoh_config:  # a configuration file says where to listen
         z.listen = ["tcp/0.0.0.0:7447"]
     with open_session(z):
-        print(f"[router] listening on {', '.join(z.listen)}", flush=True)
+        print(f"[router] listening on {', '.join(z.listen) or 'the endpoints of ' + z.zenoh_config}", flush=True)
         while not stop.wait(0.5):
             pass

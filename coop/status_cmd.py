@@ -3,6 +3,7 @@
     coop status --run-dir runs/reach                       # run id from config.toml, endpoint from endpoint.txt
     coop status --run-id 20260101-120000-abc123 --connect tcp/10.0.0.5:7447
     coop status --run-dir runs/reach --once --json         # one snapshot, a JSON object as the last line
+    coop status --zenoh-config runs/reach/zenoh.json5      # join with the run's credentials (what --run-dir does)
 
 It joins the run's Zenoh network as one more peer (or client), subscribes to every component's stats
 (`key_stats_all`) and liveliness tokens (`key_alive_all`), and shows, per role:
@@ -46,6 +47,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument(
         "--mode", choices=("peer", "client"), default="peer", help="Zenoh mode of this session (default: peer)."
     )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh configuration (JSON5: endpoints, credentials, TLS) merged under the flags; default with --run-dir: "
+        "RUN_DIR/zenoh.json5 when the run has one (a `coop train` run's credentials for joining it by hand).",
+    )
     p.add_argument("--once", action="store_true", help="Print one snapshot and exit (0: stats seen, 1: nothing seen).")
     p.add_argument("--timeout", type=float, default=30.0, help="--once: seconds to wait for stats (default: 30).")
     p.add_argument("--json", action="store_true", help="--once: also print the snapshot as a JSON object, last line.")
@@ -56,21 +63,26 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------------------------------ the command
-def _endpoints_and_run(args: argparse.Namespace) -> tuple[list[str], str | None]:
-    run_id, connect = args.run_id, list(args.connect or [])
+def _endpoints_and_run(args: argparse.Namespace) -> tuple[list[str], str | None, str]:
+    """(endpoints to connect to, run id if known, Zenoh configuration file or '')."""
+    run_id, connect, zfile = args.run_id, list(args.connect or []), args.zenoh_config or ""
     if args.run_dir:
         from coop.tool_flags import read_run_config
 
         run_dir = Path(args.run_dir)
         run_id = run_id or read_run_config(str(run_dir))["run"].run_id or None
+        if not zfile and (run_dir / "zenoh.json5").exists():
+            zfile = str(run_dir / "zenoh.json5")
         ep_file = run_dir / "endpoint.txt"
-        if not connect:
+        if not connect and not zfile:
             if not ep_file.exists():
                 raise FileNotFoundError(f"run-dir: no endpoint.txt in {run_dir} (give --connect ENDPOINT)")
             connect = [line.strip() for line in ep_file.read_text().splitlines() if line.strip()]
-    if not connect:
-        raise ValueError("give --run-dir of a `coop train` job, or --connect ENDPOINT of a component or router")
-    return connect, run_id
+    if not connect and not zfile:
+        raise ValueError(
+            "give --run-dir of a `coop train` job, --zenoh-config FILE, or --connect ENDPOINT of a component or router"
+        )
+    return connect, run_id, zfile
 
 
 class _Listener:
@@ -157,12 +169,13 @@ def run(args: argparse.Namespace) -> int:
     from common.config import ZenohConfig
     from common.transport import install_stop_handlers, open_session
 
-    connect, run_id = _endpoints_and_run(args)
+    connect, run_id, zfile = _endpoints_and_run(args)
     tty = sys.stdout.isatty()
     console = Console(highlight=False) if tty else Console(width=100, no_color=True, highlight=False)
-    cfg = ZenohConfig(mode=args.mode, connect=connect)
+    cfg = ZenohConfig(mode=args.mode, connect=connect, zenoh_config=zfile)
     cfg.validate()
-    with open_session(cfg) as session:
+    where = ", ".join(connect) or zfile
+    with open_session(cfg, client_connect_timeout_s=max(1.0, args.timeout)) as session:
         listener = _Listener(session, run_id, args.run_dir)
         try:
             if args.once:
@@ -170,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
                 snap = board.snapshot() if board is not None else None
                 if snap is None or not (snap["learner"]["seen"] or snap["replay"]["seen"] or snap["actors"]):
                     print(
-                        f"coop status: no stats heard from run {run_id or '(any)'} at {', '.join(connect)} within "
+                        f"coop status: no stats heard from run {run_id or '(any)'} at {where} within "
                         f"{args.timeout:g}s",
                         file=sys.stderr,
                         flush=True,

@@ -1,0 +1,207 @@
+"""Who may do what on a run's keys: Zenoh configuration for authentication and access control, by role.
+
+Zenoh's own mechanisms do the work: user/password authentication (`transport/auth/usrpwd`), TLS with mutual
+authentication (`transport/link/tls`, `tls/` endpoints) and access control (`access_control`: rules by key
+expression and message kind, subjects by username or certificate common name). This module only writes their
+configuration: the access-control section for a run (`access_control`), the per-run credentials `coop train`
+generates (`new_passwords`, `users_file_text`) and the JSON5 configurations of the hub and of each role
+(`hub_config`, `role_config`). `deploy/zenoh/*.json5` are this module's output for any run (`coop/*`), with TLS.
+
+Where access control is enforced: at the hub (a Zenoh router, or the replay server running as one), which accepts
+every component's connection. User/password authentication identifies the *connecting* side to the accepting one only
+(checked on zenoh 1.10.2: an access-control rule on the connecting side never matches the acceptor's username), so
+the rules live on the accepting router, and every component is a client of it, talking through it only (no direct
+peer-to-peer links that would bypass it). With mutual TLS both sides know each other's common name.
+
+Roles and what each may do (everything else is denied):
+
+| role    | puts                                   | subscribes to / queries                                 |
+| ------- | -------------------------------------- | ------------------------------------------------------- |
+| actor   | episodes, its stats, its liveliness    | weights, control, replay stats, replay liveliness        |
+| learner | weights, control, its stats, liveliness| sample (the only role that may query it), actors' liveliness |
+| replay  | its stats, its liveliness; sample replies | episodes, control, learner stats                      |
+| status  | nothing                                | every stats and liveliness key of the run               |
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+ROLES = ("replay", "learner", "actor", "status")
+
+# (flow, message kinds, key expressions under coop/<run>) allowed to each role, as seen by the hub.
+_LIVE = ["declare_liveliness_subscriber", "liveliness_query"]
+_GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
+    "actor": [
+        ("ingress", ["put"], ["episodes", "stats/actor/*"]),
+        ("ingress", ["liveliness_token"], ["alive/actor/*"]),
+        ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0"]),
+        ("ingress", _LIVE, ["alive/replay/0"]),
+        ("egress", ["put"], ["weights", "control", "stats/replay/0"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
+        ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*"]),
+    ],
+    "learner": [
+        ("ingress", ["put"], ["weights", "control", "stats/learner/0"]),
+        ("ingress", ["query"], ["sample"]),
+        ("ingress", ["liveliness_token"], ["alive/learner/0"]),
+        ("ingress", _LIVE, ["alive/actor/*", "alive/learner/0", "alive/replay/0"]),
+        ("egress", ["reply"], ["sample"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/actor/*", "alive/learner/0", "alive/replay/0"]),
+        ("egress", ["declare_subscriber"], ["weights", "control", "stats/learner/0"]),
+        ("egress", ["declare_queryable"], ["sample"]),
+    ],
+    "replay": [
+        ("ingress", ["declare_subscriber"], ["episodes", "control", "stats/learner/0"]),
+        ("ingress", ["declare_queryable"], ["sample"]),
+        ("ingress", ["reply"], ["sample"]),
+        ("ingress", ["put"], ["stats/replay/0"]),
+        ("ingress", ["liveliness_token"], ["alive/replay/0"]),
+        ("ingress", _LIVE, ["alive/replay/0"]),
+        ("egress", ["put"], ["episodes", "control", "stats/learner/0"]),
+        ("egress", ["query"], ["sample"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
+        ("egress", ["declare_subscriber"], ["stats/replay/0"]),
+    ],
+    "status": [
+        ("ingress", ["declare_subscriber"], ["stats/**"]),
+        ("ingress", _LIVE, ["alive/*/*"]),
+        ("egress", ["put"], ["stats/**"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/*/*"]),
+    ],
+}
+# A status view that does not know the run id listens on every run's keys; the hub still sends it only this run's.
+_ANY_RUN = {"status": [("ingress", ["declare_subscriber"], ["coop/*/stats/**"]), ("ingress", _LIVE, ["coop/*/alive/*/*"])]}
+
+
+def access_control(run_id: str = "*") -> dict[str, Any]:
+    """Zenoh's `access_control` section for the hub of run `run_id` ('*': any run): deny by default, allow each role
+    (username or certificate common name equal to the role's name) exactly its grants."""
+    prefix = f"coop/{run_id}"
+    rules, subjects, policies = [], [], []
+    for role in ROLES:
+        ids = []
+        grants = [(f, m, [f"{prefix}/{k}" for k in keys]) for f, m, keys in _GRANTS[role]]
+        if run_id != "*":
+            grants += _ANY_RUN.get(role, [])
+        for i, (flow, messages, keys) in enumerate(grants):
+            rid = f"{role}-{flow}-{i}"
+            rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys})
+            ids.append(rid)
+        # Two subjects per role: by user/password name, or by TLS certificate common name (lists in one subject AND).
+        subjects += [{"id": f"{role}-by-username", "usernames": [role]}, {"id": f"{role}-by-cert", "cert_common_names": [role]}]
+        policies.append({"rules": ids, "subjects": [f"{role}-by-username", f"{role}-by-cert"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def new_passwords(roles: tuple[str, ...] = ROLES) -> dict[str, str]:
+    """A fresh random password per role (per run)."""
+    return {role: secrets.token_urlsafe(24) for role in roles}
+
+
+def users_file_text(passwords: dict[str, str]) -> str:
+    """Zenoh's usrpwd dictionary file: one 'user:password' per line."""
+    return "".join(f"{user}:{pw}\n" for user, pw in passwords.items())
+
+
+def hub_config(listen: list[str], users_file: str, role: str, password: str, run_id: str = "*") -> dict[str, Any]:
+    """The hub's configuration: where it listens, whom it admits (the users file), the run's access control."""
+    return {
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": role, "password": password, "dictionary_file": users_file}}},
+        "access_control": access_control(run_id),
+    }
+
+
+def role_config(role: str, password: str | None, connect: list[str]) -> dict[str, Any]:
+    """A component's configuration: a client of the hub at `connect`, with its role's credentials (none: open)."""
+    cfg: dict[str, Any] = {
+        "mode": "client",
+        "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    if password is not None:
+        cfg["transport"] = {"auth": {"usrpwd": {"user": role, "password": password}}}
+    return cfg
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write `text` to `path` readable and writable by its owner only (mode 0600, also when it already existed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
+
+
+def to_json5(cfg: dict[str, Any], comment: str = "") -> str:
+    """A configuration as a JSON5 file (plain JSON is JSON5), with a leading comment."""
+    head = "".join(f"// {line}\n" for line in comment.splitlines()) if comment else ""
+    return head + json.dumps(cfg, indent=2) + "\n"
+
+
+def tls_link(cert_dir: str, role: str) -> dict[str, Any]:
+    """Zenoh's `transport/link/tls` for `role`: the CA that signs every certificate of the deployment, the role's
+    certificate and key (for both accepting and connecting), mutual authentication, host names verified."""
+    ca, cert, key = f"{cert_dir}/ca.pem", f"{cert_dir}/{role}.pem", f"{cert_dir}/{role}-key.pem"
+    return {
+        "root_ca_certificate": ca,
+        "listen_certificate": cert,
+        "listen_private_key": key,
+        "connect_certificate": cert,
+        "connect_private_key": key,
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+    }
+
+
+def deploy_configs(cert_dir: str = "deploy/certs", router: str = "localhost:7447") -> dict[str, dict[str, Any]]:
+    """deploy/zenoh/*.json5: a router that enforces the access control of every run (`coop/*`) over mutual TLS, and
+    one client configuration per role. Certificates from `deploy/make_test_ca.sh` (common name = role)."""
+    out: dict[str, dict[str, Any]] = {
+        "router": {
+            "mode": "router",
+            "listen": {"endpoints": [f"tls/0.0.0.0:{router.rsplit(':', 1)[1]}"]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": tls_link(cert_dir, "router")}},
+            "access_control": access_control("*"),
+        }
+    }
+    for role in ROLES:
+        cfg = role_config(role, None, [f"tls/{router}"])
+        cfg["transport"] = {"link": {"tls": tls_link(cert_dir, role)}}
+        out[role] = cfg
+    return out
+
+
+def deploy_files(cert_dir: str = "deploy/certs", router: str = "localhost:7447") -> dict[str, str]:
+    """The text of each deploy/zenoh/*.json5 (`deploy_configs` with a comment saying how to use it). Regenerate with
+    ``python -c "from common.trust import write_deploy_files; write_deploy_files('deploy/zenoh')"``."""
+    out = {}
+    for name, cfg in deploy_configs(cert_dir, router).items():
+        if name == "router":
+            note = (
+                "The hub of a multi-machine run: `coop router --zenoh-config deploy/zenoh/router.json5`.\n"
+                "Mutual TLS (certificates: deploy/make_test_ca.sh deploy/certs); access control for every run (coop/*)\n"
+                "by certificate common name = role; everything else is denied. Generated by common.trust.deploy_files()."
+            )
+        else:
+            note = (
+                f"The {name} role: `coop {name} --zenoh-config deploy/zenoh/{name}.json5 --connect tls/ROUTER_HOST:7447`.\n"
+                "A client of the router (all its traffic goes through the router, which enforces the access control),\n"
+                f"authenticated by its certificate (common name '{name}'). Generated by common.trust.deploy_files()."
+            )
+        out[f"{name}.json5"] = to_json5(cfg, note)
+    return out
+
+
+def write_deploy_files(out_dir: str) -> None:
+    for name, text in deploy_files().items():
+        (Path(out_dir) / name).write_text(text)

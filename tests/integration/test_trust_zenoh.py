@@ -1,0 +1,241 @@
+"""Authentication and access control with Zenoh's own mechanisms, on real sessions over loopback.
+
+The hub (the replay server's session, in router mode, as `coop train` runs it) admits only the run's users
+(`transport/auth/usrpwd`) or certificates (mutual TLS) and enforces the run's access control by role
+(`common.trust.access_control`); the components are its clients.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.config import ReplayConfig, ZenohConfig
+from common.messages import (
+    BatchRequest,
+    Control,
+    Stats,
+    key_alive,
+    key_alive_all,
+    key_control,
+    key_episodes,
+    key_sample,
+    key_stats,
+    key_weights,
+)
+from common.transport import free_tcp_port, open_session
+from common.trust import (
+    deploy_configs,
+    hub_config,
+    new_passwords,
+    role_config,
+    to_json5,
+    users_file_text,
+    write_private,
+)
+from replay_server.server import ReplayServer
+from replay_server.service import ReplayService
+from tests.conftest import make_episodes, sparse_reward, wait_until
+from tests.unit.test_messages import _weights
+
+RUN = "trust"
+REPO = Path(__file__).resolve().parents[2]
+
+
+class Run:
+    """A secured hub with a replay server on it, and the files of every role."""
+
+    def __init__(self, tmp: Path, spec, tls: bool = False) -> None:
+        self.dir = tmp
+        self.ep = f"{'tls/localhost' if tls else 'tcp/127.0.0.1'}:{free_tcp_port()}"
+        self.spec = spec
+        self.stack = contextlib.ExitStack()
+        if tls:
+            cfgs = deploy_configs(cert_dir=str(tmp / "certs"), router=self.ep.split("/", 1)[1])
+            cfgs["router"]["listen"]["endpoints"] = [self.ep]
+            cfgs["router"]["access_control"] = hub_config([], "", "replay", "", RUN)["access_control"]
+            hub = cfgs.pop("router")
+        else:
+            pw = new_passwords()
+            write_private(tmp / "users.txt", users_file_text(pw))
+            hub = hub_config([self.ep], str(tmp / "users.txt"), "replay", pw["replay"], RUN)
+            cfgs = {role: role_config(role, pw[role], [self.ep]) for role in pw}
+        write_private(tmp / "hub.json5", to_json5(hub))
+        for role, cfg in cfgs.items():
+            write_private(tmp / f"{role}.json5", to_json5(cfg))
+
+    def __enter__(self) -> Run:
+        self.hub = self.stack.enter_context(open_session(ZenohConfig(zenoh_config=str(self.dir / "hub.json5"), mode="router")))
+        cfg = ReplayConfig(min_size_to_sample=1, samples_per_insert=0.0, max_batch_size=64)
+        self.svc = ReplayService(self.spec, cfg, sparse_reward())
+        self.server = ReplayServer(self.hub, RUN, self.svc, stats_every_s=0.2)
+        self.stack.callback(self.server.close)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stack.close()
+
+    def session(self, role: str | None, **over):
+        """A client with `role`'s credentials; None: a peer with no credentials at all, connecting to the hub."""
+        cfg = ZenohConfig(connect=[self.ep], **over) if role is None else ZenohConfig(
+            zenoh_config=str(self.dir / f"{role}.json5"), **over)
+        return self.stack.enter_context(open_session(cfg, client_connect_timeout_s=2.0))
+
+
+def _deliver_and_listen(run: Run, outsider) -> None:
+    """What an outsider tries: an episode, a stop, listening to the weights and stats; then the run's own traffic,
+    which must get through (so the outsider's absence of effect is not a dead network)."""
+    got: list[str] = []
+    subs = [outsider.declare_subscriber(k, lambda s: got.append(str(s.key_expr))) for k in (key_weights(RUN), key_stats(RUN, "replay"))]
+    outsider.put(key_episodes(RUN), make_episodes(2, run.spec.horizon).encode())
+    outsider.put(key_control(RUN), Control("stop", "outsider").encode())
+    learner, actor = run.session("learner"), run.session("actor")
+    actor_got: list[int] = []
+    actor.declare_subscriber(key_weights(RUN), lambda s: actor_got.append(1))
+    pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_until(lambda: pub.matching_status.matching, what="the actor's publisher to match the replay server")
+    pub.put(make_episodes(1, run.spec.horizon, seed=1).encode())
+    wait_until(lambda: run.svc.buffer.episodes_inserted >= 1, what="the actor's episode")
+
+    def weights_reach_actor() -> bool:
+        learner.put(key_weights(RUN), _weights(obs_dim=4, goal_dim=3).encode())
+        return bool(actor_got)
+
+    wait_until(weights_reach_actor, interval=0.1, what="the learner's weights at the actor")
+    wait_until(lambda: run.svc.rejected == 0 and run.server.stop_event.is_set() is False, what="nothing else")
+    assert run.svc.buffer.episodes_inserted == 1  # the actor's, not the outsider's two
+    assert not run.server.stop_event.is_set()
+    assert got == []  # neither weights nor stats reached the outsider
+    for s in subs:
+        s.undeclare()
+
+
+def test_without_credentials_no_episode_no_weights_no_stop(tmp_path, tiny_spec):
+    with Run(tmp_path, tiny_spec) as run:
+        with pytest.raises(RuntimeError, match="could not open"):  # a client is refused at once
+            run.session(None, mode="client")
+        _deliver_and_listen(run, run.session(None))  # a peer opens, but its link is refused: nothing flows
+
+
+def test_a_wrong_password_is_refused(tmp_path, tiny_spec):
+    with Run(tmp_path, tiny_spec) as run:
+        bad = role_config("actor", "not-the-password", [run.ep])
+        bad["mode"] = "peer"
+        write_private(tmp_path / "bad.json5", to_json5(bad))
+        _deliver_and_listen(run, run.stack.enter_context(open_session(ZenohConfig(zenoh_config=str(tmp_path / "bad.json5")))))
+
+
+def test_an_actors_credentials_cannot_publish_weights_or_control_or_sample(tmp_path, tiny_spec):
+    with Run(tmp_path, tiny_spec) as run:
+        actor, other_actor, learner, status = (run.session(r) for r in ("actor", "actor", "learner", "status"))
+        heard: dict[str, list] = {"weights": [], "control": [], "replay_stats": [], "alive": []}
+        other_actor.declare_subscriber(key_weights(RUN), lambda s: heard["weights"].append(s.payload.to_bytes()))
+        other_actor.declare_subscriber(key_control(RUN), lambda s: heard["control"].append(s.payload.to_bytes()))
+        status.declare_subscriber(key_stats(RUN, "replay"), lambda s: heard["replay_stats"].append(s.payload.to_bytes()))
+        status.liveliness().declare_subscriber(key_alive_all(RUN), lambda s: heard["alive"].append(str(s.key_expr)), history=True)
+        spoofed = _weights(obs_dim=4, goal_dim=3)
+        spoofed.policy_version = 99
+        run.svc.insert(make_episodes(3, tiny_spec.horizon))
+        # The actor tries everything that is not its job.
+        actor.put(key_weights(RUN), spoofed.encode())
+        actor.put(key_control(RUN), Control("stop", "actor").encode())
+        actor.put(key_stats(RUN, "replay"), Stats("replay", "0", {"insert_allowed": False}).encode())
+        token = actor.liveliness().declare_token(key_alive(RUN, "learner"))
+        assert list(actor.get(key_sample(RUN), payload=BatchRequest(8, 1).encode(), timeout=2.0)) == []
+        # The learner may do its job: its weights and a stop reach the other actor, its requests are served.
+        replies = list(learner.get(key_sample(RUN), payload=BatchRequest(8, 1).encode(), timeout=5.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+        def replay_stats_arrive() -> bool:
+            run.server.publish_stats()
+            return len(heard["replay_stats"]) >= 2
+
+        wait_until(replay_stats_arrive, interval=0.1, what="the replay server's own stats at the status view")
+        good = _weights(obs_dim=4, goal_dim=3)
+
+        def learner_weights_arrive() -> bool:
+            learner.put(key_weights(RUN), good.encode())
+            return bool(heard["weights"])
+
+        wait_until(learner_weights_arrive, interval=0.1, what="the learner's weights")
+        assert all(w == good.encode() for w in heard["weights"])  # never the actor's version 99
+        assert heard["control"] == [] and not run.server.stop_event.is_set()
+        assert all(Stats.decode(p).values["insert_allowed"] is True for p in heard["replay_stats"])
+        assert key_alive(RUN, "learner") not in heard["alive"]  # the actor cannot pose as the learner
+        assert run.svc.samples == 8  # only the learner's request moved the rate limiter
+        learner.put(key_control(RUN), Control("stop", "learner").encode())
+        wait_until(lambda: run.server.stop_event.is_set() and heard["control"], what="the learner's stop")
+        token.undeclare()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test CA")
+def test_mutual_tls_admits_only_certificates_of_the_runs_ca(tmp_path, tiny_spec):
+    subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "certs")], check=True, capture_output=True)
+    subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "other"), "actor"], check=True, capture_output=True)
+    with Run(tmp_path, tiny_spec, tls=True) as run:
+        actor = run.session("actor")
+        pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: pub.matching_status.matching, what="the TLS actor to match the replay server")
+        pub.put(make_episodes(1, tiny_spec.horizon).encode())
+        wait_until(lambda: run.svc.buffer.episodes_inserted == 1, what="an episode over TLS")
+        # no client certificate, or one signed by another CA: refused
+        for name, tls in (("nocert", {"root_ca_certificate": str(tmp_path / "certs" / "ca.pem")}),
+                          ("foreign", {"root_ca_certificate": str(tmp_path / "certs" / "ca.pem"),
+                                       "connect_certificate": str(tmp_path / "other" / "actor.pem"),
+                                       "connect_private_key": str(tmp_path / "other" / "actor-key.pem")})):
+            cfg = role_config("actor", None, [run.ep])
+            cfg["transport"] = {"link": {"tls": tls}}
+            write_private(tmp_path / f"{name}.json5", to_json5(cfg))
+            with pytest.raises(RuntimeError, match="could not open"):
+                with open_session(ZenohConfig(zenoh_config=str(tmp_path / f"{name}.json5")), client_connect_timeout_s=2.0):
+                    pass
+        # the actor's certificate still cannot stop the run: access control by common name
+        actor.put(key_control(RUN), Control("stop").encode())
+        learner = run.session("learner")
+        assert len(list(learner.get(key_sample(RUN), payload=BatchRequest(8, 1).encode(), timeout=5.0))) == 1
+        assert not run.server.stop_event.is_set() and np.isfinite(run.svc.samples)
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test CA")
+def test_deploy_configs_a_router_between_every_role(tmp_path, tiny_spec):
+    """deploy/zenoh/*.json5 as shipped (only certificate paths and the port changed): a `coop router` with the access
+    control of every run, and replay, learner, actor as its TLS clients."""
+    from learner.batch_source import ZenohBatchSource
+
+    subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "certs")], check=True, capture_output=True)
+    router = f"localhost:{free_tcp_port()}"
+    for name, cfg in deploy_configs(cert_dir=str(tmp_path / "certs"), router=router).items():
+        if name == "router":
+            cfg["listen"]["endpoints"] = [f"tls/{router}"]  # loopback only, for the test
+        write_private(tmp_path / f"{name}.json5", to_json5(cfg))
+    z = lambda role: ZenohConfig(zenoh_config=str(tmp_path / f"{role}.json5"))  # noqa: E731
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(open_session(z("router")))
+        replay, learner, actor = (stack.enter_context(open_session(z(r), client_connect_timeout_s=10.0))
+                                  for r in ("replay", "learner", "actor"))
+        svc = ReplayService(tiny_spec, ReplayConfig(min_size_to_sample=1, samples_per_insert=0.0), sparse_reward())
+        server = ReplayServer(replay, RUN, svc, stats_every_s=0.2)
+        stack.callback(server.close)
+        pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: pub.matching_status.matching, what="the actor's publisher to match through the router")
+        pub.put(make_episodes(2, tiny_spec.horizon).encode())
+        wait_until(lambda: svc.buffer.episodes_inserted == 2, what="episodes through the router")
+        source = ZenohBatchSource(learner, RUN, batch_size=8, batches_per_reply=1, prefetch=1)
+        stack.callback(source.close)
+        assert source.next_batch(timeout=10.0) is not None  # the learner queries, the replay server answers
+        assert list(actor.get(key_sample(RUN), payload=BatchRequest(8, 1).encode(), timeout=2.0)) == []
+        got = []
+        actor.declare_subscriber(key_weights(RUN), lambda s: got.append(1))
+        actor.put(key_control(RUN), Control("stop").encode())
+
+        def weights_arrive() -> bool:
+            learner.put(key_weights(RUN), _weights(obs_dim=4, goal_dim=3).encode())
+            return bool(got)
+
+        wait_until(weights_arrive, interval=0.1, what="the learner's weights at the actor, through the router")
+        assert not server.stop_event.is_set()

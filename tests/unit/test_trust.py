@@ -1,0 +1,70 @@
+"""The trust configuration: deploy files in step with their generator, private files, the Zenoh config merge."""
+
+from __future__ import annotations
+
+import json
+import stat
+from pathlib import Path
+
+import pytest
+
+from common.config import ZenohConfig
+from common.transport import zenoh_config
+from common.trust import ROLES, access_control, deploy_files, write_private
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_deploy_zenoh_files_are_the_generators_output():
+    for name, text in deploy_files().items():
+        path = REPO / "deploy" / "zenoh" / name
+        assert path.read_text() == text, f"{path} is stale: regenerate it (common.trust.deploy_files says how)"
+
+
+def test_access_control_allows_each_role_its_grants_only():
+    acl = access_control("r1")
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    by_subject = {s: p["rules"] for p in acl["policies"] for s in p["subjects"]}
+    rules = {r["id"]: r for r in acl["rules"]}
+
+    def allowed(role: str, flow: str, message: str) -> set[str]:
+        return {k for rid in by_subject[f"{role}-by-username"] for k in rules[rid]["key_exprs"]
+                if rules[rid]["flows"] == [flow] and message in rules[rid]["messages"]}
+
+    assert allowed("actor", "ingress", "put") == {"coop/r1/episodes", "coop/r1/stats/actor/*"}
+    assert allowed("learner", "ingress", "put") == {"coop/r1/weights", "coop/r1/control", "coop/r1/stats/learner/0"}
+    assert allowed("learner", "ingress", "query") == {"coop/r1/sample"}
+    assert allowed("actor", "ingress", "query") == set() and allowed("status", "ingress", "put") == set()
+    assert allowed("replay", "ingress", "reply") == {"coop/r1/sample"}
+    assert {s["id"] for s in acl["subjects"]} == {f"{r}-by-{k}" for r in ROLES for k in ("username", "cert")}
+
+
+def test_private_files_are_owner_only(tmp_path):
+    p = tmp_path / "secret.json5"
+    p.write_text("old")
+    p.chmod(0o644)
+    write_private(p, "new")
+    assert p.read_text() == "new" and stat.S_IMODE(p.stat().st_mode) == 0o600
+
+
+def test_zenoh_file_is_merged_under_the_flags(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text('// a comment\n{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:9"] }, '
+                 'transport: { auth: { usrpwd: { user: "actor", password: "pw" } } } }\n')
+    conf = zenoh_config(ZenohConfig(zenoh_config=str(f)))  # flags at their defaults: the file's settings stay
+    get = lambda k: json.loads(conf.get_json(k))  # noqa: E731
+    assert get("mode") == "client" and get("connect/endpoints") == ["tcp/127.0.0.1:9"]
+    assert get("transport/auth/usrpwd/user") == "actor"
+    assert get("scouting/multicast/enabled") is False  # not in the file: our default
+    assert get("connect/timeout_ms") > 0  # a client gives up in bounded time
+    conf = zenoh_config(ZenohConfig(zenoh_config=str(f), mode="router", connect=["tcp/127.0.0.1:5"]))
+    assert json.loads(conf.get_json("mode")) == "router"  # flags given win
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:5"]
+    assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == "pw"
+
+
+def test_a_bad_zenoh_file_names_itself(tmp_path):
+    f = tmp_path / "bad.json5"
+    f.write_text("{ modez: 1 }")
+    with pytest.raises(ValueError, match="bad.json5"):
+        zenoh_config(ZenohConfig(zenoh_config=str(f)))
