@@ -42,6 +42,12 @@ class RunConfig:
     two_process: bool = _f(False, "Local two-process test mode: replay server + learner in one process, one actor.")
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")
     start_timeout_s: float = _f(120.0, "Seconds to wait for components to come up before giving up.")
+    open_run: bool = _f(
+        False,
+        "`coop train`: no per-run credentials and no access control (anyone who can reach the run's loopback endpoint "
+        "may join and publish). Default: a fresh password per role, written to RUN_DIR/zenoh/ (owner-only), and the "
+        "run's access control enforced by the hub; RUN_DIR/zenoh.json5 lets its owner join by hand.",
+    )
     launch_time: float = _f(0.0, "Unix time the job was launched; wall_time_s counts from it (0: from learner start).")
 
     def validate(self) -> None:

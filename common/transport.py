@@ -81,6 +81,21 @@ def open_session(cfg: ZenohConfig, client_connect_timeout_s: float = CLIENT_CONN
         session.close()
 
 
+def ensure_sole(session: zenoh.Session, run_id: str, role: str, timeout_s: float = 2.0) -> None:
+    """Refuse to start a second `role` (learner, replay) in a live run: RuntimeError when another one's liveliness
+    token for this run answers. Call before declaring our own token (which would answer too)."""
+    from common.messages import key_alive
+
+    key = key_alive(run_id, role)
+    alive = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
+    if alive:
+        raise RuntimeError(
+            f"run {run_id!r} already has a live {role} (its liveliness token {key} answered): a second one would split "
+            f"the run's {'weights and sampling' if role == 'learner' else 'episodes and batches'}; stop the other one "
+            "or choose another --run-id"
+        )
+
+
 def via_shared_memory(payload: zenoh.ZBytes) -> bool:
     """Whether a received payload arrived in Zenoh shared memory (same host, both sides with shared_memory on)."""
     return payload.as_shm() is not None

@@ -43,7 +43,7 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("ingress", _LIVE, ["alive/replay/0"]),
         ("egress", ["put"], ["weights", "control", "stats/replay/0"]),
         ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
-        ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*"]),
+        ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*", "stats/**"]),
     ],
     "learner": [
         ("ingress", ["put"], ["weights", "control", "stats/learner/0"]),
@@ -52,7 +52,7 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("ingress", _LIVE, ["alive/actor/*", "alive/learner/0", "alive/replay/0"]),
         ("egress", ["reply"], ["sample"]),
         ("egress", ["liveliness_token", "reply"], ["alive/actor/*", "alive/learner/0", "alive/replay/0"]),
-        ("egress", ["declare_subscriber"], ["weights", "control", "stats/learner/0"]),
+        ("egress", ["declare_subscriber"], ["weights", "control", "stats/learner/0", "stats/**"]),
         ("egress", ["declare_queryable"], ["sample"]),
     ],
     "replay": [
@@ -65,7 +65,7 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("egress", ["put"], ["episodes", "control", "stats/learner/0"]),
         ("egress", ["query"], ["sample"]),
         ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
-        ("egress", ["declare_subscriber"], ["stats/replay/0"]),
+        ("egress", ["declare_subscriber"], ["stats/replay/0", "stats/**"]),
     ],
     "status": [
         ("ingress", ["declare_subscriber"], ["stats/**"]),
@@ -75,7 +75,15 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
     ],
 }
 # A status view that does not know the run id listens on every run's keys; the hub still sends it only this run's.
-_ANY_RUN = {"status": [("ingress", ["declare_subscriber"], ["coop/*/stats/**"]), ("ingress", _LIVE, ["coop/*/alive/*/*"])]}
+# Publishers must hear of the subscriptions that want their data (a client's publisher drops what nobody it knows of
+# subscribes to): hence the declare_subscriber egress grants of the stats keys status views subscribe to.
+_STATS_VIEWS = [("egress", ["declare_subscriber"], ["coop/*/stats/**"])]
+_ANY_RUN = {
+    "status": [("ingress", ["declare_subscriber"], ["coop/*/stats/**"]), ("ingress", _LIVE, ["coop/*/alive/*/*"])],
+    "actor": _STATS_VIEWS,
+    "learner": _STATS_VIEWS,
+    "replay": _STATS_VIEWS,
+}
 
 
 def access_control(run_id: str = "*") -> dict[str, Any]:

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from common.envs import EnvSpec
-from common.messages import MAX_POLICY_VERSION, Batches, Episodes, MessageError, Weights
+from common.messages import MAX_ACTOR_ID, MAX_POLICY_VERSION, Batches, Episodes, MessageError, Weights
 
 ACTION_TOLERANCE = 1e-5  # relative: actors clip to max_action in float32, so a legal action exceeds it by rounding only
 MAX_VERSION_JUMP = 10_000  # one broadcast moves the version by 1; an actor that has weights never sees a jump this big
@@ -108,9 +108,20 @@ def check_batches(b: Batches, spec: EnvSpec, batch_size: int, n_batches: int, ma
     _within(b.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
 
 
-def reported_version(values: dict) -> int:
-    """The `policy_version` of a learner's stats: an int in [0, MAX_POLICY_VERSION]."""
+def reported_version(values: dict, known: int | None = None) -> int:
+    """The `policy_version` of a learner's stats: an int in [0, MAX_POLICY_VERSION], not more than MAX_VERSION_JUMP
+    past the `known` one (the learner reports every second, a few dozen versions at most)."""
     v = values.get("policy_version")
     if type(v) is not int or not 0 <= v <= MAX_POLICY_VERSION:
         raise _err("policy_version", "range", f"{v!r} is not a policy version")
+    if known is not None and v > known + MAX_VERSION_JUMP:
+        raise _err("policy_version", "ahead", f"{v} jumps more than {MAX_VERSION_JUMP} past {known}")
     return v
+
+
+def actor_ident(key: str) -> int:
+    """The actor id at the end of a liveliness key ``coop/<run>/alive/actor/<id>``: a decimal in [0, MAX_ACTOR_ID]."""
+    ident = key.rsplit("/", 1)[-1]
+    if not (ident.isascii() and ident.isdigit() and int(ident) <= MAX_ACTOR_ID):
+        raise _err("ident", "range", f"actor id {ident[:40]!r} is not a number in [0, {MAX_ACTOR_ID}]")
+    return int(ident)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from common.config import to_toml
 from common.envs import env_spec, make_env, reward_fn
-from common.transport import open_session
+from common.transport import ensure_sole, open_session
 
 
 def _spec_and_reward(cfgs: dict):
@@ -26,14 +26,18 @@ def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
 
     spec, rfn, env = _spec_and_reward(cfgs)
     service = ReplayService(spec, cfgs["replay"], rfn, seed=cfgs["run"].seed)
-    with open_session(cfgs["zenoh"]) as session:
-        server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
-        try:
-            print(f"[replay] run_id={run_id} serving (capacity {service.buffer.max_episodes * spec.horizon} transitions)", flush=True)
-            server.run(external_stop=stop)
-        finally:
-            server.close()
-            env.close()
+    try:
+        with open_session(cfgs["zenoh"]) as session:
+            ensure_sole(session, run_id, "replay")
+            server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
+            try:
+                capacity = service.buffer.max_episodes * spec.horizon
+                print(f"[replay] run_id={run_id} serving (capacity {capacity} transitions)", flush=True)
+                server.run(external_stop=stop)
+            finally:
+                server.close()
+    finally:
+        env.close()
 
 
 def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
@@ -55,6 +59,8 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
         write_run_config(cfgs, run_dir, run_id)
     lc = cfgs["learner"]
     with open_session(cfgs["zenoh"]) as session:
+        for role in ("replay", "learner") if with_replay else ("learner",):
+            ensure_sole(session, run_id, role)
         server = None
         if with_replay:
             from replay_server.server import ReplayServer

@@ -42,6 +42,7 @@ from common.normalizer import Normalizer, normalize
 from common.policy import NumpyPolicy
 from common.rejections import Rejections, guarded
 from common.threads import keep_freed_heap
+from common.validation import actor_ident
 from learner.batch_source import BatchSource
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
@@ -76,9 +77,12 @@ class ActorsAlive:
         self._sub = session.liveliness().declare_subscriber(key_alive_all(run_id, "actor"), on, history=True)
 
     def _on(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            actor_ident(key)  # a token that is no actor's is counted as rejected, not as an actor
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(str(sample.key_expr))
+                self._alive.add(key)
             else:
                 self._alive.discard(str(sample.key_expr))
 

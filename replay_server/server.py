@@ -76,7 +76,8 @@ class ReplayServer:
             self.stop_event.set()
 
     def _on_learner_stats(self, sample: zenoh.Sample) -> None:
-        self.service.note_learner_version(reported_version(Stats.decode(sample.payload.to_bytes()).values))
+        values = Stats.decode(sample.payload.to_bytes()).values
+        self.service.note_learner_version(reported_version(values, self.service.learner_version))
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:

@@ -94,9 +94,10 @@ def test_status_sees_actor_replay_and_learner_then_sigint_stops_everything(tmp_p
         assert snap["actors_alive"] == 1
         assert "learner" in status.stdout and "actors" in status.stdout  # the table, before the JSON
 
-        # Without a run id, the single run heard on the network is the one shown.
+        # Without a run id, the single run heard on the network is the one shown; the run's credentials (its
+        # zenoh.json5, what --run-dir used above) let a user join by hand.
         found = subprocess.run(
-            [*COOP, "status", "--connect", endpoint, "--mode", "client", "--once", "--json", "--timeout", "60"],
+            [*COOP, "status", "--zenoh-config", str(run_dir / "zenoh.json5"), "--once", "--json", "--timeout", "60"],
             capture_output=True,
             text=True,
             timeout=120,

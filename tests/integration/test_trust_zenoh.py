@@ -239,3 +239,43 @@ def test_deploy_configs_a_router_between_every_role(tmp_path, tiny_spec):
 
         wait_until(weights_arrive, interval=0.1, what="the learner's weights at the actor, through the router")
         assert not server.stop_event.is_set()
+
+
+def test_a_second_learner_or_replay_server_of_a_live_run_refuses_to_start(zenoh_pair, tiny_spec):
+    from common.transport import ensure_sole
+
+    hub, other, _ = zenoh_pair
+    ensure_sole(other, RUN, "replay")  # nobody yet: fine
+    svc = ReplayService(tiny_spec, ReplayConfig(), sparse_reward())
+    server = ReplayServer(hub, RUN, svc)
+    token = hub.liveliness().declare_token(key_alive(RUN, "learner"))
+    try:
+        for role in ("replay", "learner"):  # once the tokens have reached the other peer
+            wait_until(lambda r=role: list(other.liveliness().get(key_alive(RUN, r), timeout=1.0)), what="tokens")
+            with pytest.raises(RuntimeError, match=f"already has a live {role}"):
+                ensure_sole(other, RUN, role)
+        ensure_sole(other, "another-run", "learner")  # run ids keep runs apart
+    finally:
+        token.undeclare()
+        server.close()
+    wait_until(lambda: not list(other.liveliness().get(key_alive(RUN, "replay"), timeout=1.0)), what="the token gone")
+    ensure_sole(other, RUN, "replay")
+
+
+def test_a_status_view_hears_every_components_publisher(tmp_path, tiny_spec):
+    """A client's publisher drops what no subscriber it knows of wants: the hub must tell each role of the status
+    views' subscriptions (with and without the run id), or a role's stats reach nobody."""
+    with Run(tmp_path, tiny_spec) as run:
+        status = run.session("status")
+        heard: dict[str, set] = {"run": set(), "any": set()}
+        status.declare_subscriber(f"coop/{RUN}/stats/**", lambda s: heard["run"].add(str(s.key_expr).split("/")[3]))
+        status.declare_subscriber("coop/*/stats/**", lambda s: heard["any"].add(str(s.key_expr).split("/")[3]))
+        pubs = {role: run.session(role).declare_publisher(key_stats(RUN, role)) for role in ("actor", "learner")}
+
+        def all_heard() -> bool:
+            run.server.publish_stats()
+            for role, pub in pubs.items():
+                pub.put(Stats(role, "0", {"x": 1}).encode())
+            return heard["run"] == heard["any"] == {"actor", "learner", "replay"}
+
+        wait_until(all_heard, interval=0.1, what="every role's stats at the status view")

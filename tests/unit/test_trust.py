@@ -68,3 +68,14 @@ def test_a_bad_zenoh_file_names_itself(tmp_path):
     f.write_text("{ modez: 1 }")
     with pytest.raises(ValueError, match="bad.json5"):
         zenoh_config(ZenohConfig(zenoh_config=str(f)))
+
+
+def test_open_run_writes_no_credentials(tmp_path):
+    """--open-run opts out: no zenoh.json5, no per-run credentials (a user's --zenoh-config still applies)."""
+    from coop.launcher import write_zenoh_files
+
+    files = write_zenoh_files(tmp_path, "r1", "tcp/127.0.0.1:7447", "", open_run=True)
+    assert files == {"hub": "", "learner": "", "actor": ""}
+    assert not (tmp_path / "zenoh.json5").exists() and not (tmp_path / "zenoh").exists()
+    files = write_zenoh_files(tmp_path / "secured", "r1", "tcp/127.0.0.1:7447", "", open_run=False)
+    assert set(files) == {"hub", "learner", "actor"} and (tmp_path / "secured" / "zenoh.json5").exists()
