@@ -39,7 +39,7 @@ class Rejections:
             self._counts[key] = self._counts.get(key, 0) + 1
             self.last = f"{key}: {text}"
         if first:
-            self._log(f"[{self.who}] rejected a {what} message ({reason}): {text} (further ones counted, not logged)")
+            self._log(f"[{self.who}] rejected {what} ({reason}): {text} (further ones for this reason counted, not logged)")
 
     def error(self, what: str, e: MessageError) -> None:
         self.reject(what, e.reason, str(e))
