@@ -1,4 +1,6 @@
-"""`python -m benchmarks --list` and `python -m benchmarks NAME [--quick]`.
+"""`python -m benchmarks --list` and `python -m benchmarks NAME [--quick] [--tls]`.
+
+`--tls` (replay_ingest, weights_broadcast): also measure over mutual TLS, side by side with plain TCP.
 
 The last line a run prints is one JSON object: ``{"bench", "value", "baseline", "ratio", "unit", ...}``.
 """
@@ -7,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 import math
 import sys
@@ -74,6 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("name", nargs="?", help="Benchmark to run (see --list).")
     parser.add_argument("--list", action="store_true", help="List the benchmarks and exit.")
     parser.add_argument("--quick", action="store_true", help="A shorter run (under a minute for most benchmarks).")
+    parser.add_argument(
+        "--tls",
+        action="store_true",
+        help="Also measure over mutual TLS, side by side with plain TCP (benchmarks with a tls mode: replay_ingest, "
+        "weights_broadcast; needs openssl for the test CA).",
+    )
     args = parser.parse_args(argv)
     if args.list:
         found, errors = discover()
@@ -88,7 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     module = _find(args.name)
     if module is None:
         parser.error(f"no benchmark named {args.name!r} (see --list)")
-    result = module.run(quick=args.quick)
+    kwargs = {"quick": args.quick}
+    if args.tls:
+        if "tls" not in inspect.signature(module.run).parameters:
+            parser.error(f"{args.name} has no --tls mode")
+        kwargs["tls"] = True
+    result = module.run(**kwargs)
     record = result_record(module.NAME, result)
     sys.stderr.flush()
     sys.stdout.flush()

@@ -88,6 +88,39 @@ def connect_cfg(endpoint: str, shared_memory: bool = True):
     return ZenohConfig(mode="peer", connect=[endpoint], shared_memory=shared_memory)
 
 
+def tls_material(out_dir: str) -> str:
+    """A throwaway CA and a 'bench' certificate in `out_dir` (deploy/make_test_ca.sh; needs openssl)."""
+    script = Path(__file__).resolve().parents[1] / "deploy" / "make_test_ca.sh"
+    subprocess.run([str(script), out_dir, "bench"], check=True, capture_output=True)
+    return out_dir
+
+
+def link_cfgs(link: str, shared_memory: bool = True, tls_dir: str | None = None):
+    """(listen, connect) ZenohConfigs of one fresh loopback endpoint over `link`: 'tcp', or 'tls' (mutual TLS with
+    the certificates of `tls_material(tls_dir)`: what a run with the deploy/zenoh configs pays per byte)."""
+    import json
+
+    from common.config import ZenohConfig
+    from common.transport import free_tcp_port
+
+    port = free_tcp_port()
+    if link == "tcp":
+        ep = f"tcp/127.0.0.1:{port}"
+        return listen_cfg(ep, shared_memory), connect_cfg(ep, shared_memory)
+    if link != "tls" or tls_dir is None:
+        raise ValueError(f"link: {link!r} (tcp, or tls with a tls_dir)")
+    from common.trust import tls_link
+
+    path = Path(tls_dir) / "bench-tls.json5"
+    if not path.exists():
+        path.write_text(json.dumps({"transport": {"link": {"tls": tls_link(tls_dir, "bench")}}}))
+    ep = f"tls/127.0.0.1:{port}"
+    return (
+        ZenohConfig(mode="peer", listen=[ep], shared_memory=shared_memory, zenoh_config=str(path)),
+        ZenohConfig(mode="peer", connect=[ep], shared_memory=shared_memory, zenoh_config=str(path)),
+    )
+
+
 def bench_run_id(bench: str) -> str:
     return f"bench-{bench}-{os.getpid()}"
 

@@ -8,6 +8,11 @@ actor's publisher settings. The clock runs from the 'go' to the moment `service.
 Baseline: `ReplayService.insert` of the same decoded episodes, as many times, in this process (and, beside it,
 `insert_payload`: decode + validate + insert, which is what the server does per message).
 Both buffers are touched once beforehand, so page faults of a fresh buffer are in neither.
+
+With `--tls` the head configuration (K=2, 2 episodes a message) is also measured over mutual TLS (the deploy/zenoh
+setup: a test CA, certificates both ways), and both links with Zenoh shared memory off (every byte through the
+link, as between hosts), each beside its own in-process baseline: the JSON line gains tls_* fields and the
+TLS / TCP ratios.
 """
 
 from __future__ import annotations
@@ -18,11 +23,9 @@ from benchmarks._common import (
     FETCH_PUSH,
     Children,
     bench_run_id,
-    connect_cfg,
     env_spec_and_reward,
-    listen_cfg,
+    link_cfgs,
     load_note,
-    loopback_endpoint,
     median,
     ratio,
     say,
@@ -94,8 +97,12 @@ def in_process(spec, rfn, eps, payload, messages: int) -> tuple[float, float]:
     return insert_rate, payload_rate
 
 
-def over_zenoh(k: int, n_episodes: int, transitions: int, rounds: int, spec, rfn, eps, payload) -> dict:
-    """Alternating rounds: in-process baseline, then K publishers into a live server. Medians over the rounds."""
+def over_zenoh(
+    k: int, n_episodes: int, transitions: int, rounds: int, spec, rfn, eps, payload, link: str = "tcp",
+    shared_memory: bool = True, tls_dir: str | None = None,
+) -> dict:
+    """Alternating rounds: in-process baseline, then K publishers into a live server over `link` (tcp, tls).
+    Medians over the rounds."""
     from common.config import ReplayConfig
     from common.transport import open_session
     from replay_server.server import ReplayServer
@@ -104,12 +111,12 @@ def over_zenoh(k: int, n_episodes: int, transitions: int, rounds: int, spec, rfn
     per_msg = n_episodes * spec.horizon
     per_pub = max(1, transitions // (k * per_msg))
     expected = per_pub * k * per_msg
-    run_id = bench_run_id(NAME)
-    endpoint = loopback_endpoint()
+    run_id = bench_run_id(NAME) + f"-{link}-{'shm' if shared_memory else 'socket'}"
+    listen, connect = link_cfgs(link, shared_memory, tls_dir)
     zen, zen_cpu, base, base_payload = [], [], [], []
     service = ReplayService(spec, ReplayConfig(samples_per_insert=0.0), rfn)
     touch(service)
-    with open_session(listen_cfg(endpoint)) as session, Children() as children:
+    with open_session(listen) as session, Children() as children:
         server = ReplayServer(session, run_id, service, stats_every_s=1.0)
         try:
             done = children.queue()
@@ -118,7 +125,7 @@ def over_zenoh(k: int, n_episodes: int, transitions: int, rounds: int, spec, rfn
                 cq, ready = children.queue(), children.event()
                 children.start(
                     publisher_child,
-                    connect_cfg(endpoint),
+                    connect,
                     run_id,
                     spec,
                     n_episodes,
@@ -166,7 +173,8 @@ def over_zenoh(k: int, n_episodes: int, transitions: int, rounds: int, spec, rfn
                 zen_cpu.append(expected / cpu)
                 say(
                     NAME,
-                    f"K={k} x {n_episodes} episodes/message, round {r + 1}/{rounds}: over Zenoh "
+                    f"K={k} x {n_episodes} episodes/message, {link}, shared memory {'on' if shared_memory else 'off'}, "
+                    f"round {r + 1}/{rounds}: over Zenoh "
                     f"{zen[-1]:,.0f} transitions/s ({zen_cpu[-1]:,.0f} per server CPU-second, {expected:,} "
                     f"counted exactly); in-process insert {b:,.0f}, decode+insert {bp:,.0f}",
                 )
@@ -184,7 +192,7 @@ def over_zenoh(k: int, n_episodes: int, transitions: int, rounds: int, spec, rfn
     }
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, tls: bool = False) -> dict:
     say(NAME, load_note())
     spec, rfn = env_spec_and_reward(FETCH_PUSH)
     import numpy as np
@@ -202,6 +210,7 @@ def run(quick: bool = False) -> dict:
         )
         results[(k, n_eps)] = over_zenoh(k, n_eps, transitions, rounds, spec, rfn, eps, payload)
     head = results[(2, 2)]
+    side = _tls_side_by_side(spec, rfn, transitions, rounds, head) if tls else {}
     out = {
         "value": head["zenoh"],
         "baseline": head["insert"],
@@ -215,9 +224,41 @@ def run(quick: bool = False) -> dict:
         "per_server_cpu_s": head["zenoh_per_server_cpu_s"],
         "baseline_decode_insert": head["insert_payload"],
         "load": load_note(),
+        **side,
     }
     for (k, n_eps), r in results.items():
         if (k, n_eps) != (2, 2):
             out[f"k{k}_n{n_eps}"] = round(r["zenoh"])
             out[f"k{k}_n{n_eps}_baseline"] = round(r["insert"])
     return out
+
+
+def _tls_side_by_side(spec, rfn, transitions: int, rounds: int, tcp_shm: dict) -> dict:
+    """The head configuration over mutual TLS, and both links with shared memory off, beside plain TCP."""
+    import tempfile
+
+    import numpy as np
+
+    from benchmarks._common import tls_material
+
+    eps = synthetic_episodes(spec, 2, np.random.default_rng(0))
+    payload = eps.encode()
+    with tempfile.TemporaryDirectory(prefix="coop-bench-tls-") as tmp:
+        tls_material(tmp)
+        got = {("tcp", True): tcp_shm}
+        for link, shm in (("tls", True), ("tcp", False), ("tls", False)):
+            got[(link, shm)] = over_zenoh(2, 2, transitions, rounds, spec, rfn, eps, payload, link, shm, tmp)
+    for shm in (True, False):
+        tcp, tls = got[("tcp", shm)]["zenoh"], got[("tls", shm)]["zenoh"]
+        say(NAME, f"shared memory {'on ' if shm else 'off'}: TLS {tls:,.0f} vs TCP {tcp:,.0f} transitions/s "
+                  f"(TLS / TCP {ratio(tls, tcp):.3f})")
+    return {
+        "tls_value": got[("tls", True)]["zenoh"],
+        "tls_vs_tcp": ratio(got[("tls", True)]["zenoh"], got[("tcp", True)]["zenoh"]),
+        "tls_per_server_cpu_s": got[("tls", True)]["zenoh_per_server_cpu_s"],
+        "tcp_socket_value": got[("tcp", False)]["zenoh"],
+        "tls_socket_value": got[("tls", False)]["zenoh"],
+        "tls_vs_tcp_socket": ratio(got[("tls", False)]["zenoh"], got[("tcp", False)]["zenoh"]),
+        "tcp_socket_per_server_cpu_s": got[("tcp", False)]["zenoh_per_server_cpu_s"],
+        "tls_socket_per_server_cpu_s": got[("tls", False)]["zenoh_per_server_cpu_s"],
+    }

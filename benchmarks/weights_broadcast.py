@@ -10,6 +10,9 @@ Baseline: `Weights.encode()` + `Weights.decode()` in this process.
 Each N is measured twice, in turn: with Zenoh shared memory on (`ZenohConfig.shared_memory`, the default: the payload
 crosses in a shared-memory pool, only a descriptor over the socket) and off (every byte over loopback TCP); the JSON
 line carries both and their ratio, and the share of broadcasts whose every copy did arrive in shared memory.
+
+With `--tls`, each of those is measured again over mutual TLS (the deploy/zenoh setup: a test CA, certificates both
+ways), in turn with plain TCP: the JSON line gains tls_* fields and the TLS / TCP ratios.
 """
 
 from __future__ import annotations
@@ -21,11 +24,9 @@ from benchmarks._common import (
     FETCH_PUSH,
     Children,
     bench_run_id,
-    connect_cfg,
     env_spec_and_reward,
-    listen_cfg,
+    link_cfgs,
     load_note,
-    loopback_endpoint,
     median,
     percentile,
     random_weights,
@@ -100,26 +101,28 @@ class Acks:
             return dict(self.times[version])
 
 
-def broadcast_latencies(n: int, reps: int, weights, shared_memory: bool = True) -> tuple[list[float], list[float], float]:
-    """(publish -> last decode, publish -> last ack received) in seconds, `reps` broadcasts to `n` fresh children, and
-    the share of the timed broadcasts whose every copy arrived in shared memory."""
+def broadcast_latencies(
+    n: int, reps: int, weights, shared_memory: bool = True, link: str = "tcp", tls_dir: str | None = None
+) -> tuple[list[float], list[float], float]:
+    """(publish -> last decode, publish -> last ack received) in seconds, `reps` broadcasts to `n` fresh children over
+    `link` (tcp, tls), and the share of the timed broadcasts whose every copy arrived in shared memory."""
     import zenoh
 
     from common.messages import key_stats, key_weights
     from common.transport import open_session
 
-    run_id = bench_run_id(NAME) + f"-n{n}-{'shm' if shared_memory else 'socket'}"
-    endpoint = loopback_endpoint()
+    run_id = bench_run_id(NAME) + f"-n{n}-{link}-{'shm' if shared_memory else 'socket'}"
+    listen, connect = link_cfgs(link, shared_memory, tls_dir)
     acks = Acks()
     lat, rtt, all_shm = [], [], 0
-    with open_session(listen_cfg(endpoint, shared_memory)) as session, Children() as children:
+    with open_session(listen) as session, Children() as children:
         pub = session.declare_publisher(key_weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
         sub = session.declare_subscriber(key_stats(run_id, ACK_ROLE, "*"), acks.on_sample)
         try:
             readies = [children.event() for _ in range(n)]
             for i, ready in enumerate(readies):
                 children.start(
-                    subscriber_child, connect_cfg(endpoint, shared_memory), run_id, i, ready, name=f"weights-sub{i}"
+                    subscriber_child, connect, run_id, i, ready, name=f"weights-sub{i}"
                 )
             wait_for(lambda: all(r.is_set() for r in readies), 180.0, f"{n} subscriber processes", interval=0.05)
             # Warm-up: broadcast until one version reaches every subscriber (all routes are up), then a few more.
@@ -153,7 +156,10 @@ def broadcast_latencies(n: int, reps: int, weights, shared_memory: bool = True) 
     return lat, rtt, all_shm / reps
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, tls: bool = False) -> dict:
+    import tempfile
+
+    from benchmarks._common import tls_material
     from common.messages import Weights
 
     say(NAME, load_note())
@@ -171,20 +177,35 @@ def run(quick: bool = False) -> dict:
     base = median(local)
     say(NAME, f"in-process encode + decode: median {base * 1e3:.2f} ms, p90 {percentile(local, 90) * 1e3:.2f} ms")
     res: dict[tuple[int, bool], dict] = {}
-    # Each N twice, Zenoh shared memory on (the default) and off (every byte over loopback TCP), alternated.
-    for n in (1, 8):
-        for shm in (True, False):
-            lat, rtt, shm_share = broadcast_latencies(n, reps, weights, shared_memory=shm)
-            r = res[(n, shm)] = {"median": median(lat), "p90": percentile(lat, 90), "rtt": median(rtt), "shm": shm_share}
-            say(
-                NAME,
-                f"N={n}, shared memory {'on ' if shm else 'off'}: publish -> all decoded: median "
-                f"{r['median'] * 1e3:.2f} ms, p90 {r['p90'] * 1e3:.2f} ms (ack back at {r['rtt'] * 1e3:.2f} ms) over "
-                f"{reps} broadcasts; every copy in shared memory in {100 * shm_share:.0f}% of them",
-            )
+    tls_res: dict[tuple[int, bool], dict] = {}
+    links = ("tcp", "tls") if tls else ("tcp",)
+    # Each N twice, Zenoh shared memory on (the default) and off (every byte over the loopback link), alternated;
+    # with --tls, each of those over TCP and over mutual TLS in turn.
+    with tempfile.TemporaryDirectory(prefix="coop-bench-tls-") as tmp:
+        if tls:
+            tls_material(tmp)
+        for n in (1, 8):
+            for shm in (True, False):
+                for link in links:
+                    lat, rtt, shm_share = broadcast_latencies(n, reps, weights, shm, link, tmp)
+                    r = {"median": median(lat), "p90": percentile(lat, 90), "rtt": median(rtt), "shm": shm_share}
+                    (res if link == "tcp" else tls_res)[(n, shm)] = r
+                    say(
+                        NAME,
+                        f"N={n}, {link}, shared memory {'on ' if shm else 'off'}: publish -> all decoded: median "
+                        f"{r['median'] * 1e3:.2f} ms, p90 {r['p90'] * 1e3:.2f} ms (ack back at {r['rtt'] * 1e3:.2f} ms) "
+                        f"over {reps} broadcasts; every copy in shared memory in {100 * shm_share:.0f}% of them",
+                    )
     for n in (1, 8):
         say(NAME, f"N={n}: shared memory on / off latency: {ratio(res[(n, True)]['median'], res[(n, False)]['median']):.2f}")
     on1, on8, off1, off8 = res[(1, True)], res[(8, True)], res[(1, False)], res[(8, False)]
+    side = {}
+    if tls:
+        for (n, shm), r in tls_res.items():
+            tag = f"n{n}_{'shm' if shm else 'socket'}"
+            side[f"tls_{tag}_ms"] = r["median"] * 1e3
+            side[f"tls_vs_tcp_{tag}"] = ratio(r["median"], res[(n, shm)]["median"])
+            say(NAME, f"N={n}, shared memory {'on ' if shm else 'off'}: TLS / TCP latency {side[f'tls_vs_tcp_{tag}']:.2f}")
     return {
         "value": on1["median"] * 1e3,
         "baseline": base * 1e3,
@@ -202,4 +223,5 @@ def run(quick: bool = False) -> dict:
         "payload_bytes": len(payload),
         "broadcasts": reps,
         "load": load_note(),
+        **side,
     }
