@@ -155,7 +155,6 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     cfgs["zenoh"].listen, cfgs["zenoh"].connect, cfgs["zenoh"].zenoh_config = [], [], ""
     run.launch_time = time.time()  # the learner's wall_time_s counts from here, so times include start-up
     write_run_config(cfgs, run_dir, run_id)
-    (run_dir / "endpoint.txt").write_text(hub + "\n")
     (run_dir / "logs").mkdir(exist_ok=True)
     zfiles = write_zenoh_files(run_dir, run_id, hub, user_zenoh, run.open_run)
     cfg_path = str(run_dir / "config.toml")
@@ -171,6 +170,7 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     mode = "two-process" if run.two_process else f"{n_actors} actor(s)"
     trust = "open (no credentials)" if run.open_run else "per-run credentials"
     print(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub} {trust}", flush=True)
+    (run_dir / "endpoint.txt").write_text(hub + "\n")  # after the zenoh files: whoever sees it can join
 
     view = make_view()
     children: list[Child] = []

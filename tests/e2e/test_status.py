@@ -75,6 +75,7 @@ def test_status_sees_actor_replay_and_learner_then_sigint_stops_everything(tmp_p
         assert train.poll() is None, "".join(lines)
         endpoint = (run_dir / "endpoint.txt").read_text().strip()
         assert endpoint.startswith("tcp/127.0.0.1:")
+        wait_until(lambda: bool(lines), timeout=10, what="coop train's first line")
         assert f"hub={endpoint}" in lines[0]
 
         status = subprocess.run(

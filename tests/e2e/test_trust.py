@@ -209,7 +209,8 @@ def test_outside_peer_and_buggy_insiders_do_not_wreck_the_run(tmp_path):
     reader.start()
     second = None
     try:
-        wait_until(lambda: (run_dir / "zenoh.json5").exists() or train.poll() is not None, timeout=60, what="zenoh.json5")
+        wait_until(lambda: (run_dir / "endpoint.txt").exists() or train.poll() is not None, timeout=60,
+                   what="endpoint.txt (written after the run's zenoh files)")
         assert train.poll() is None, "".join(lines)
         # The run's secrets: owner-only.
         zdir = run_dir / "zenoh"
