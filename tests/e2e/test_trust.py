@@ -253,6 +253,7 @@ def test_outside_peer_and_buggy_insiders_do_not_wreck_the_run(tmp_path):
             except AssertionError:
                 raise AssertionError({who: watch.rejected(who) for who in EXPECT}) from None
             token.undeclare()
+            counted = {who: sum(watch.rejected(who).values()) for who in EXPECT}
         out, _ = second.communicate(timeout=120)
         assert second.returncode == 1 and "already has a live learner" in out, out[-2000:]
         assert train.wait(timeout=300) == 0, "".join(lines)[-3000:]
@@ -260,8 +261,13 @@ def test_outside_peer_and_buggy_insiders_do_not_wreck_the_run(tmp_path):
         last = final_row(run_dir)
         assert last["env_steps"] >= 5000 and last["actors_alive"] == 1
         assert last["replay_rejected"] == sum(EXPECT["replay/0"].values())
+        print(f"\nrejections counted {counted}; final eval success {last['eval_success']}, env steps {last['env_steps']}")
         assert last["eval_success"] >= 0.9, f"final eval success {last['eval_success']}"
         assert processes_mentioning(str(run_dir)) == []
+    except BaseException as e:  # say what the run was doing: its output and the components' logs
+        logs = "".join(f"\n--- {f.name}:\n" + "\n".join(f.read_text(errors="replace").splitlines()[-15:])
+                       for f in sorted((run_dir / "logs").glob("*.log"))) if (run_dir / "logs").exists() else ""
+        raise AssertionError(f"{type(e).__name__}: {e}\n--- coop train:\n{''.join(lines)[-3000:]}{logs}") from e
     finally:
         for p in (train, second):
             if p is not None and p.poll() is None:
