@@ -264,7 +264,7 @@ def test_outside_peer_and_buggy_insiders_do_not_wreck_the_run(tmp_path):
         print(f"\nrejections counted {counted}; final eval success {last['eval_success']}, env steps {last['env_steps']}")
         assert last["eval_success"] >= 0.9, f"final eval success {last['eval_success']}"
         assert processes_mentioning(str(run_dir)) == []
-    except BaseException as e:  # say what the run was doing: its output and the components' logs
+    except Exception as e:  # say what the run was doing: its output and the components' logs
         logs = "".join(f"\n--- {f.name}:\n" + "\n".join(f.read_text(errors="replace").splitlines()[-15:])
                        for f in sorted((run_dir / "logs").glob("*.log"))) if (run_dir / "logs").exists() else ""
         raise AssertionError(f"{type(e).__name__}: {e}\n--- coop train:\n{''.join(lines)[-3000:]}{logs}") from e
