@@ -42,6 +42,12 @@ class RunConfig:
     two_process: bool = _f(False, "Local two-process test mode: replay server + learner in one process, one actor.")
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")
     start_timeout_s: float = _f(120.0, "Seconds to wait for components to come up before giving up.")
+    open_run: bool = _f(
+        False,
+        "`coop train`: no per-run credentials and no access control (anyone who can reach the run's loopback endpoint "
+        "may join and publish). Default: a fresh password per role, written to RUN_DIR/zenoh/ (owner-only), and the "
+        "run's access control enforced by the hub; RUN_DIR/zenoh.json5 lets its owner join by hand.",
+    )
     launch_time: float = _f(0.0, "Unix time the job was launched; wall_time_s counts from it (0: from learner start).")
     restart: bool = _f(
         True,
@@ -120,6 +126,11 @@ class EnvConfig:
 class ZenohConfig:
     """How this process joins the Zenoh network."""
 
+    zenoh_config: str = _f(
+        "",
+        "A Zenoh configuration file in Zenoh's own JSON5 format (authentication, TLS, access control, ...), merged "
+        "under the flags: flags given with a non-default value win, defaults fill only what the file leaves unset.",
+    )
     mode: str = _f("peer", "Zenoh mode: peer, client or router.")
     connect: list = _f([], "Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).", action="append")
     listen: list = _f([], "Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).", action="append")
@@ -137,6 +148,8 @@ class ZenohConfig:
         for ep in list(self.connect) + list(self.listen):
             if "/" not in ep:
                 raise ConfigError(f"connect/listen: endpoint {ep!r} must look like tcp/HOST:PORT")
+        if self.zenoh_config and not Path(self.zenoh_config).is_file():
+            raise ConfigError(f"zenoh_config: no file {self.zenoh_config}")
 
 
 @dataclass
@@ -190,6 +203,16 @@ class ReplayConfig:
         500.0, "Allowed drift from the target ratio, in inserted transitions' worth of samples."
     )
     batches_per_reply: int = _f(2, "Batches served per learner request.")
+    max_batch_size: int = _f(
+        0, "Largest batch_size a request may ask for; bigger requests are rejected, not served (0: the run's learner "
+        "batch_size)."
+    )
+    max_batches_per_request: int = _f(
+        0, "Most batches one request may ask for; more are rejected, not served (0: batches_per_reply)."
+    )
+    max_pending_requests: int = _f(
+        0, "Requests queued at most; further ones are refused as busy (0: twice the run's learner prefetch)."
+    )
     stats_every_s: float = _f(1.0, "Seconds between replay stats and flow-control messages.")
     max_message_mb: float = _f(64.0, "Largest episode message accepted, in MiB.")
     snapshot: str = _f(
@@ -203,10 +226,28 @@ class ReplayConfig:
         200_000, "--snapshot auto turns snapshots on for runs of at least this many env steps."
     )
 
+    max_abs_value: float = _f(
+        1e4,
+        "Largest |value| accepted in observations, goals and rewards (episodes in, batches out). Legitimate values of "
+        "every supported task are far below the learner's clip_obs (200), so anything beyond 1e4 is a fault; 1e4 "
+        "leaves room for raw velocity features while keeping squared distances and the normaliser's sums far from "
+        "float32 overflow.",
+    )
+    max_version_lead: int = _f(
+        1000,
+        "How far an episode's policy_version may run ahead of the learner's latest reported version (the learner "
+        "reports once a second and publishes up to a few dozen versions a second); newer ones are rejected.",
+    )
+
     def validate(self) -> None:
-        _positive(self, "capacity", "batches_per_reply", "snapshot_every_s")
+        _positive(self, "capacity", "batches_per_reply", "snapshot_every_s", "max_abs_value", "max_message_mb")
         if self.snapshot not in SNAPSHOT_MODES:
             raise ConfigError(f"snapshot: must be one of {', '.join(SNAPSHOT_MODES)}, got {self.snapshot!r}")
+        if self.max_version_lead < 0:
+            raise ConfigError(f"max_version_lead: must be >= 0, got {self.max_version_lead}")
+        for n in ("max_batch_size", "max_batches_per_request", "max_pending_requests"):
+            if getattr(self, n) < 0:
+                raise ConfigError(f"{n}: must be >= 0 (0: from the learner's config), got {getattr(self, n)}")
         if self.replay_k < 0:
             raise ConfigError(f"replay_k: must be >= 0, got {self.replay_k}")
         if self.samples_per_insert < 0 or self.samples_per_insert_tolerance < 0:
@@ -395,11 +436,37 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
         cfg = cls(**values)
         cfg.validate()
         out[sec] = cfg
+    _derive_request_limits(out, flat)
     _validate_across(out)
     return out
 
 
 GRASP_START_ENVS = ("robosuite:Lift", "robosuite:TwoArmLift")  # envs with a scripted grasped start
+def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:
+    """The replay server's per-request limits left at 0 come from the run's learner config (its section when resolved
+    here, else the TOML's keys, else the defaults): the learner's requests are the only ones it has to serve."""
+    rc = cfgs.get("replay")
+    if rc is None:
+        return
+    lc = cfgs.get("learner")
+    defaults = LearnerConfig()
+
+    def learner(name: str) -> int:
+        if lc is not None:
+            return getattr(lc, name)
+        return _coerce(name, flat[name], int) if name in flat else getattr(defaults, name)
+
+    if rc.max_batch_size == 0:
+        rc.max_batch_size = learner("batch_size")
+    if rc.max_batches_per_request == 0:
+        rc.max_batches_per_request = rc.batches_per_reply
+    if rc.max_pending_requests == 0:
+        rc.max_pending_requests = 2 * learner("prefetch")
+    if lc is not None and lc.batch_size > rc.max_batch_size:
+        raise ConfigError(
+            f"max_batch_size: {rc.max_batch_size} is below batch_size {lc.batch_size}: the replay server would refuse "
+            "every request of the learner"
+        )
 
 
 def _validate_across(cfgs: dict[str, Any]) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from common.config import to_toml
 from common.envs import env_spec, make_env, reward_fn
-from common.transport import open_session
+from common.transport import ensure_sole, open_session
 
 
 def _spec_and_reward(cfgs: dict):
@@ -55,6 +55,7 @@ def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
     service, snap = _replay_service(cfgs, spec, rfn, _run_dir(cfgs, run_id))
     try:
         with open_session(cfgs["zenoh"]) as session:
+            ensure_sole(session, run_id, "replay")
             server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
             try:
                 where = f", snapshots every {snap.every_s:g} s to {snap.path}" if snap else ", no snapshots"
@@ -88,6 +89,8 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
         write_run_config(cfgs, run_dir, run_id)
     lc = cfgs["learner"]
     with open_session(cfgs["zenoh"]) as session:
+        for role in ("replay", "learner") if with_replay else ("learner",):
+            ensure_sole(session, run_id, role)
         server = snap = None
         if with_replay:
             from replay_server.server import ReplayServer
@@ -99,7 +102,10 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
             stats_thread.start()
             status_fn = service.status
         else:
-            source = ZenohBatchSource(session, run_id, lc.batch_size, cfgs["replay"].batches_per_reply, lc.prefetch)
+            source = ZenohBatchSource(
+                session, run_id, lc.batch_size, cfgs["replay"].batches_per_reply, lc.prefetch, spec=spec,
+                max_abs_value=cfgs["replay"].max_abs_value,
+            )
             status_fn = None
         learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
         try:
@@ -129,9 +135,9 @@ def run_actor(cfgs: dict, run_id: str, stop: threading.Event) -> None:
 def run_router(cfgs: dict, stop: threading.Event) -> None:
     z = cfgs["zenoh"]
     z.mode = "router"
-    if not z.listen:
+    if not z.listen and not z.zenoh_config:  # a configuration file says where to listen
         z.listen = ["tcp/0.0.0.0:7447"]
     with open_session(z):
-        print(f"[router] listening on {', '.join(z.listen)}", flush=True)
+        print(f"[router] listening on {', '.join(z.listen) or 'the endpoints of ' + z.zenoh_config}", flush=True)
         while not stop.wait(0.5):
             pass

@@ -24,7 +24,9 @@ from common.messages import (
     key_sample,
     key_stats,
 )
+from common.rejections import guarded
 from common.transport import via_shared_memory
+from common.validation import reported_version
 from replay_server.service import ReplayService
 
 SAMPLE_WAIT_S = 0.5  # longest a query waits for the rate limiter before a 'wait' reply; learner get timeouts exceed it
@@ -37,15 +39,24 @@ class ReplayServer:
         self.service = service
         self.stats_every_s = stats_every_s
         self.stop_event = threading.Event()
-        self.bad_requests = 0
+        self.rejections = service.rejections
         self.episode_messages = 0
         self.episodes_via_shm = 0  # of those, how many arrived in Zenoh shared memory
-        self._queries: queue.Queue = queue.Queue()
+        cfg = service.cfg
+        # Bounded work per request: the run's learner asks for at most this; bigger requests are refused unserved.
+        self.max_batch = cfg.max_batch_size or 65536
+        self.max_batches = cfg.max_batches_per_request or cfg.batches_per_reply
+        self._queries: queue.Queue = queue.Queue(maxsize=cfg.max_pending_requests or 16)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "replay"), congestion_control=zenoh.CongestionControl.BLOCK)
         service._on_flow_change = lambda allowed: self.publish_stats()
-        self._sub = session.declare_subscriber(key_episodes(run_id), self._on_episodes)
-        self._queryable = session.declare_queryable(key_sample(run_id), self._queries.put)
-        self._control = session.declare_subscriber(key_control(run_id), self._on_control)
+        # Every callback is guarded: a message that breaks one is counted, never raised into Zenoh's thread.
+        self._sub = session.declare_subscriber(key_episodes(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
+        self._queryable = session.declare_queryable(key_sample(run_id), guarded(self._on_query, self.rejections, "batch_request"))
+        self._control = session.declare_subscriber(key_control(run_id), guarded(self._on_control, self.rejections, "control"))
+        # The learner's stats tell its newest policy version, the bound on the versions episodes may claim.
+        self._learner = session.declare_subscriber(
+            key_stats(run_id, "learner"), guarded(self._on_learner_stats, self.rejections, "learner_stats")
+        )
         self._token = session.liveliness().declare_token(key_alive(run_id, "replay"))
         self._worker = threading.Thread(target=self._serve_queries, name="replay-sample", daemon=True)
         self._worker.start()
@@ -56,29 +67,48 @@ class ReplayServer:
             self.episodes_via_shm += 1
         self.service.insert_payload(sample.payload.to_bytes())
 
+    @property
+    def bad_requests(self) -> int:
+        return self.rejections.count("batch_request.")
+
     def _on_control(self, sample: zenoh.Sample) -> None:
+        if Control.decode(sample.payload.to_bytes()).command == "stop":
+            self.stop_event.set()
+
+    def _on_learner_stats(self, sample: zenoh.Sample) -> None:
+        values = Stats.decode(sample.payload.to_bytes()).values
+        self.service.note_learner_version(reported_version(values, self.service.learner_version))
+
+    def _on_query(self, query: zenoh.Query) -> None:
         try:
-            if Control.decode(sample.payload.to_bytes()).command == "stop":
-                self.stop_event.set()
-        except MessageError:
-            pass
+            self._queries.put_nowait(query)
+        except queue.Full:  # more requests in flight than the learner ever keeps: refuse, unserved
+            try:
+                self.rejections.reject("batch_request", "busy", f"more than {self._queries.maxsize} requests pending")
+                query.reply_err("busy")
+            finally:
+                query.drop()
 
     def _serve_queries(self) -> None:
+        answer = guarded(self._answer, self.rejections, "batch_request")
+        drop = guarded(lambda q: q.drop(), self.rejections, "batch_request")
         while not self.stop_event.is_set():
             try:
                 query = self._queries.get(timeout=0.2)
             except queue.Empty:
                 continue
             try:
-                self._answer(query)
+                answer(query)
             finally:
-                query.drop()
+                drop(query)
 
     def _answer(self, query: zenoh.Query) -> None:
         try:
-            req = BatchRequest.decode(query.payload.to_bytes() if query.payload is not None else b"")
+            req = BatchRequest.decode(
+                query.payload.to_bytes() if query.payload is not None else b"", self.max_batch, self.max_batches
+            )
         except MessageError as e:
-            self.bad_requests += 1
+            self.rejections.error("batch_request", e)
             query.reply_err(f"bad request: {e}")
             return
         batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S)
@@ -108,7 +138,7 @@ class ReplayServer:
         self.stop_event.set()
         self.service.close()
         self._worker.join(timeout=2.0)
-        for entity in (self._sub, self._queryable, self._control, self._token, self._stats_pub):
+        for entity in (self._sub, self._queryable, self._control, self._learner, self._token, self._stats_pub):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001 - already gone when the session closed first

@@ -16,6 +16,8 @@ import numpy as np
 from common.config import ReplayConfig
 from common.envs import EnvSpec
 from common.messages import Batches, Episodes, MessageError, ReplayStatus
+from common.rejections import Rejections
+from common.validation import check_episodes
 from replay_server.buffer import EpisodeBuffer
 from replay_server.her import RewardFn
 from replay_server.rate_limiter import RateLimiter
@@ -46,8 +48,8 @@ class ReplayService:
         self._closed = False
         self.inserted = 0  # transitions
         self.samples = 0  # sampled transitions
-        self.rejected = 0
-        self.last_reject_reason = ""
+        self.rejections = Rejections("replay")  # every message the replay server turned away, by reason
+        self.learner_version: int | None = None  # the newest policy_version the learner reported (None: not heard yet)
         self._success = deque(maxlen=100)
         self._returns = deque(maxlen=100)
         self._on_flow_change = on_flow_change
@@ -68,17 +70,46 @@ class ReplayService:
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
 
+    def note_learner_version(self, version: int) -> None:
+        """The learner reported `version` (its stats): episodes may not claim a policy much newer than that."""
+        with self._lock:
+            self.learner_version = version if self.learner_version is None else max(self.learner_version, version)
+
+    def check(self, eps: Episodes) -> None:
+        """Validation by meaning against this run (`common.validation.check_episodes`); raises MessageError."""
+        lv = self.learner_version
+        check_episodes(
+            eps,
+            self.spec,
+            self.cfg.max_abs_value,
+            max_episodes=self.buffer.max_episodes,
+            max_policy_version=None if lv is None else lv + self.cfg.max_version_lead,
+        )
+
     def insert_payload(self, payload: bytes) -> bool:
-        """Decode and insert one wire message. A bad message is rejected, counted and leaves the buffer untouched."""
+        """Decode, validate against the run and insert one wire message. A bad message is rejected, counted by reason
+        and leaves the buffer untouched; nothing raises."""
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
+            self.check(eps)
             self.insert(eps)
             return True
-        except (MessageError, ValueError) as e:
-            with self._lock:
-                self.rejected += 1
-                self.last_reject_reason = str(e)
-            return False
+        except MessageError as e:
+            self.rejections.error("episodes", e)
+        except ValueError as e:  # the buffer's shape check
+            self.rejections.reject("episodes", "shape", str(e))
+        except Exception as e:  # noqa: BLE001 - one message must not take the server down
+            self.rejections.reject("episodes", "internal", f"{type(e).__name__}: {e}")
+        return False
+
+    @property
+    def rejected(self) -> int:
+        """Messages rejected so far (all kinds: episodes, requests, control, ...)."""
+        return self.rejections.total
+
+    @property
+    def last_reject_reason(self) -> str:
+        return self.rejections.last
 
     # ------------------------------------------------------------------ sampling
     def sample(self, batch_size: int, n_batches: int = 1, timeout: float = 1.0) -> Batches | None:
@@ -231,7 +262,9 @@ class ReplayService:
             "capacity": self.buffer.max_episodes * self.buffer.horizon,
             "insert_rate": (s.env_steps - self._rate_base[0]) / elapsed,
             "sample_rate": (s.samples - self._rate_base[1]) / elapsed,
-            "last_reject_reason": self.last_reject_reason,
+            "last_reject_reason": self.last_reject_reason[:500],
+            "learner_version": self.learner_version,
+            **self.rejections.stats_values(),
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
             **extras,
         }
