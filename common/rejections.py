@@ -58,6 +58,12 @@ class Rejections:
         with self._lock:
             return sum(n for k, n in self._counts.items() if k.startswith(prefix))
 
+    def restore(self, counts: dict[str, int]) -> None:
+        """Continue from the counts a snapshot saved (`counts()`); reasons already counted here are added to."""
+        with self._lock:
+            for key, n in counts.items():
+                self._counts[str(key)] = self._counts.get(str(key), 0) + int(n)
+
     def stats_values(self) -> dict[str, Any]:
         """``rejected`` (the total) and ``rejected.<what>.<reason>`` for each reason seen."""
         counts = self.counts()

@@ -210,6 +210,7 @@ class ReplayService:
                 "inserted": self.inserted,
                 "samples": self.samples,
                 "rejected": self.rejected,
+                "rejections": self.rejections.counts(),
                 "episodes_inserted": self.buffer.episodes_inserted,
                 "next_slot": self.buffer.next_slot,
                 "rng": self._rng.bit_generator.state,
@@ -231,7 +232,9 @@ class ReplayService:
             n = self.buffer.load_episodes(arrays, int(meta["episodes_inserted"]), int(meta.get("next_slot", 0)))
             self.inserted = int(meta["inserted"])
             self.samples = int(meta["samples"])
-            self.rejected = int(meta.get("rejected", 0))
+            # by reason; a snapshot without them (older format) keeps its total under one key
+            saved = meta.get("rejections") or ({"episodes.before_restore": meta["rejected"]} if meta.get("rejected") else {})
+            self.rejections.restore(saved)
             self._success.extend(float(x) for x in meta.get("success", []))
             self._returns.extend(float(x) for x in meta.get("returns", []))
             if meta.get("rng"):

@@ -54,6 +54,7 @@ def test_service_state_survives_a_snapshot(tmp_path, tiny_spec, inserted_episode
     for i in range(inserted_episodes):
         svc.insert(make_episodes(1, tiny_spec.horizon, seed=i))
     assert svc.sample(4, 2, timeout=0.1) is not None
+    svc.rejections.reject("episodes", "actions.range", "a test rejection")  # counted by reason, kept across restore
     before_meta, before = svc.snapshot_state()
     snap = Snapshotter(svc, tmp_path / "buf.snapshot", every_s=60.0, log=lambda _: None)
     r = snap.snapshot_now()
@@ -64,8 +65,9 @@ def test_service_state_survives_a_snapshot(tmp_path, tiny_spec, inserted_episode
     assert Snapshotter(fresh, tmp_path / "buf.snapshot", 60.0, log=lines.append).restore() == r.episodes
     after_meta, after = fresh.snapshot_state()
     assert buffer_checksum(after) == r.checksum and f"checksum={r.checksum}" in lines[0]
-    for k in ("inserted", "samples", "episodes_inserted", "rng", "success"):
+    for k in ("inserted", "samples", "episodes_inserted", "rng", "success", "rejected", "rejections"):
         assert after_meta[k] == before_meta[k], k
+    assert fresh.rejections.counts() == {"episodes.actions.range": 1}
     # the rate limiter continues from the restored counters, and sampling draws what the original would have
     assert fresh.status().insert_allowed == svc.status().insert_allowed
     a, b = svc.sample(4, 1, timeout=0.1), fresh.sample(4, 1, timeout=0.1)
