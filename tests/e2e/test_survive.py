@@ -275,7 +275,8 @@ def test_learner_without_a_replay_server_gives_up_after_replay_wait_s(tmp_path):
 
 def test_a_stray_stop_does_not_end_the_run(tmp_path):
     """A Control 'stop' from someone else than the learner ends the replay server and the actor with status 0 before
-    the learner has finished: `coop train` treats them as dead, restarts them, and the run reaches its budget."""
+    the learner has finished: `coop train` treats them as dead, restarts them, and the run reaches its budget. (An
+    open run: with per-run credentials, the default, no one but the learner may send a stop at all: test_trust.)"""
     import tomllib
 
     from common.config import ZenohConfig
@@ -283,7 +284,7 @@ def test_a_stray_stop_does_not_end_the_run(tmp_path):
     from common.transport import open_session
 
     t = Train(tmp_path, *REACH, "--total-env-steps", "3000", "--eval-every", "3000", "--eval-episodes", "5",
-              "--snapshot", "on")
+              "--snapshot", "on", "--open-run")
     try:
         wait_until(lambda: _updates(t) > 0, timeout=180, interval=0.2, what="training")
         run_id = tomllib.loads((t.run_dir / "config.toml").read_text())["run"]["run_id"]
