@@ -35,8 +35,9 @@ SIDES = {  # name: LearnerConfig overrides
 }
 
 
-def _layout() -> list[tuple[str, int, int]]:
-    """TwoArmLift's observation layout (docs/robosuite.md), without building the simulator."""
+def two_arm_layout() -> list[tuple[str, int, int]]:
+    """TwoArmLift's observation layout (docs/robosuite.md) without building the simulator: 2 x 40 arm entries, the
+    pot (15), the handles (6); tests/synergy_fixtures.py uses it too."""
     sizes = []
     for i in range(2):
         for name, size in (("joint_pos_sin", 7), ("joint_pos_cos", 7), ("joint_vel", 7), ("eef_pos", 3),
@@ -56,7 +57,7 @@ def _estimators(path: Path) -> Path:
 
     from learner.forward_models import ForwardModel, model_layout, save_estimators
 
-    layout, slices = _layout(), [(0, 4), (4, 8)]
+    layout, slices = two_arm_layout(), [(0, 4), (4, 8)]
     torch.manual_seed(0)
     models = {f"arm{i}": ForwardModel(model_layout(layout, slices, (i,))) for i in range(2)}
     return save_estimators(path, models, ENV, OBS_DIM, ACT_DIM, layout, slices)

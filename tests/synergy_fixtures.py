@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.synergy_update import two_arm_layout
 from learner.forward_models import ForwardModel, model_layout, save_estimators
 
 ENV = "robosuite:TwoArmLift"
@@ -14,24 +15,8 @@ OBS_DIM, GOAL_DIM, ACT_DIM = 101, 6, 8
 ACTION_SLICES = [(0, 4), (4, 8)]
 
 
-def two_arm_layout() -> list[tuple[str, int, int]]:
-    """TwoArmLift's observation layout (docs/robosuite.md): 2 x 40 arm entries, the pot (15), the handles (6)."""
-    sizes = []
-    for i in range(2):
-        for name, size in (("joint_pos_sin", 7), ("joint_pos_cos", 7), ("joint_vel", 7), ("eef_pos", 3),
-                           ("eef_rot6", 6), ("eef_linvel", 3), ("gripper_qpos", 2), ("gripper_qvel", 2),
-                           (f"eef_to_handle{i}", 3)):
-            sizes.append((f"arm{i}/{name}", size))
-    sizes += [("pot/pos", 3), ("pot/rot6", 6), ("pot/linvel", 3), ("pot/angvel", 3), ("handle0/pos", 3), ("handle1/pos", 3)]
-    out, start = [], 0
-    for name, size in sizes:
-        out.append((name, start, start + size))
-        start += size
-    assert start == OBS_DIM
-    return out
-
-
 LAYOUT = two_arm_layout()
+assert LAYOUT[-1][2] == OBS_DIM
 
 
 def arm_model(arm: int, seed: int = 0) -> ForwardModel:
