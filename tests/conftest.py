@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import time
 from collections.abc import Callable
 
@@ -67,3 +68,14 @@ def offscreen_gl() -> None:
     if os.environ.get("COOP_REQUIRE_GL") == "1":
         pytest.fail(f"COOP_REQUIRE_GL=1 but {problem}")
     pytest.skip(problem)
+
+
+@pytest.fixture(autouse=True)
+def _no_flush_to_zero_leak():
+    """The learner turns on flush-to-zero in the thread that trains (`learner.learner.flush_denormals`); a test that
+    builds a Learner does so in pytest's own thread, where it would change float arithmetic for every later test
+    (hypothesis refuses to generate floats with subnormals flushed). Turn it off again after each test."""
+    yield
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_flush_denormal(False)
