@@ -40,12 +40,14 @@ DESCRIPTION = "final eval success of FetchReach with one SIGKILL each of actor, 
 class _Stats:
     """The run's stats messages (latest per role/ident, with arrival times), from one Zenoh peer."""
 
-    def __init__(self, endpoint: str, run_id: str) -> None:
+    def __init__(self, endpoint: str, run_id: str, zenoh_config: str = "") -> None:
         from common.config import ZenohConfig
         from common.messages import key_stats_all
         from common.transport import open_session
 
-        self._cm = open_session(ZenohConfig(mode="peer", connect=[endpoint]))
+        # With the run's credentials (RUN_DIR/zenoh.json5, the 'status' role), as `coop status --run-dir` joins.
+        self._cm = open_session(ZenohConfig(mode="client" if zenoh_config else "peer", connect=[endpoint],
+                                            zenoh_config=zenoh_config))
         self.session = self._cm.__enter__()
         self.lock = threading.Lock()
         self.latest: dict[tuple[str, str], tuple[float, dict]] = {}
@@ -122,7 +124,8 @@ def _chaos_run(run_dir: Path, total: int, seed: int, rng: np.random.Generator) -
     try:
         wait_for(lambda: (run_dir / "endpoint.txt").exists() and (run_dir / "config.toml").exists(), 120, "the run dir")
         run_id = tomllib.loads((run_dir / "config.toml").read_text())["run"]["run_id"]
-        stats = _Stats((run_dir / "endpoint.txt").read_text().strip(), run_id)
+        join = run_dir / "zenoh.json5"
+        stats = _Stats((run_dir / "endpoint.txt").read_text().strip(), run_id, str(join) if join.exists() else "")
         order = [str(r) for r in rng.permutation(["actor", "replay", "learner"])]
         first = rng.uniform(0.2, 0.5)  # then 15% of the budget apart: the last by 80%
         gaps = rng.uniform(0.15, 0.15 + (0.8 - first - 0.3) / 2, size=2)
