@@ -58,6 +58,23 @@ def load_note() -> str:
 
 
 # ------------------------------------------------------------------------------------------------------ waiting
+def live_processes() -> list[tuple[int, str]]:
+    """(pid, command line) of every live process but this one, zombies awaiting their reaper left out (read from
+    /proc); the chaos benchmark and the e2e tests find a run's processes with it."""
+    out = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        if ") Z " not in stat:
+            out.append((int(pid), cmd))
+    return out
+
+
 def wait_for(pred: Callable[[], bool], timeout: float, what: str, interval: float = 0.005) -> float:
     """Poll `pred` until it holds (returns the time.monotonic() when it did); TimeoutError naming `what` if not."""
     deadline = time.monotonic() + timeout

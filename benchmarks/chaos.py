@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._common import load_note, say, wait_for
+from benchmarks._common import live_processes, load_note, say, wait_for
 
 NAME = "chaos"
 DESCRIPTION = "final eval success of FetchReach with one SIGKILL each of actor, replay server, learner vs no faults"
@@ -81,16 +81,9 @@ class _Stats:
 
 
 def _pid(run_dir: Path, role: str) -> int | None:
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:
-            continue
-        if str(run_dir) in cmd and f" -m coop {role} " in cmd and ") Z " not in stat:
-            return int(pid)
+    for pid, cmd in live_processes():
+        if str(run_dir) in cmd and f" -m coop {role} " in cmd:
+            return pid
     return None
 
 

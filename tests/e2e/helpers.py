@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from benchmarks._common import live_processes
 from learner.metrics import read_metrics
 
 
@@ -19,18 +20,7 @@ def coop(*args: str, timeout: float = 600, check: bool = True) -> subprocess.Com
 
 def processes_mentioning(text: str) -> list[str]:
     """Command lines of live processes whose argv mentions `text` (e.g. a unique run directory)."""
-    out = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:
-            continue
-        if text in cmd and ") Z " not in stat:  # ignore zombies awaiting their reaper
-            out.append(f"{pid}: {cmd}")
-    return out
+    return [f"{pid}: {cmd}" for pid, cmd in live_processes() if text in cmd]
 
 
 def final_row(run_dir: Path) -> dict:
