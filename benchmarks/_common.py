@@ -248,9 +248,17 @@ def synthetic_episodes(spec, n: int, rng: np.random.Generator, actor_id: int = 0
 
 
 def prefilled_service(
-    env_id: str, transitions: int, seed: int = 0, samples_per_insert: float = 0.0, capacity: int | None = None
+    env_id: str,
+    transitions: int,
+    seed: int = 0,
+    samples_per_insert: float = 0.0,
+    capacity: int | None = None,
+    max_batch_size: int | None = None,
+    spec_and_reward: tuple | None = None,
 ):
-    """A ReplayService of `env_id`'s spec holding `transitions` synthetic transitions (same seed, same content)."""
+    """A ReplayService of `env_id`'s spec holding `transitions` synthetic transitions (same seed, same content).
+    `max_batch_size`: the largest request it serves (default: the default learner's batch_size, 256);
+    `spec_and_reward`: `env_spec_and_reward(env_id)` when the caller already has it (else an environment is made)."""
     from replay_server.service import ReplayService
 
     cfgs = default_cfgs(env_id, seed)
@@ -258,7 +266,9 @@ def prefilled_service(
     rcfg.samples_per_insert = samples_per_insert
     if capacity is not None:
         rcfg.capacity = capacity
-    spec, rfn = env_spec_and_reward(env_id)
+    if max_batch_size is not None:
+        rcfg.max_batch_size = max_batch_size
+    spec, rfn = spec_and_reward or env_spec_and_reward(env_id)
     service = ReplayService(spec, rcfg, rfn, seed=seed)
     rng = np.random.default_rng(seed)
     left = transitions // spec.horizon

@@ -22,6 +22,7 @@ EXPECTED = {
     "end_to_end",
     "time_to_success",
     "synergy_update",
+    "replay_scale",
 }
 
 
