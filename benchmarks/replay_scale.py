@@ -365,7 +365,11 @@ class Rig:
 
     def counts(self) -> dict:
         self.srv_cmd.put("counts")
-        return self.srv_rep.get(timeout=30.0)
+        try:
+            return self.srv_rep.get(timeout=30.0)
+        except queue.Empty:
+            self.children.check_alive()
+            raise TimeoutError(f"{self.sc.env_id}: the replay server child did not answer in 30 s") from None
 
     def gather(self, what: str, timeout: float) -> list[tuple]:
         out = []
