@@ -3,6 +3,8 @@ complete episode to the replay server. No torch: the policy runs in numpy from t
 
 Call loop::
 
+    take an id (--actor-id, or one derived from the Zenoh session id that no live actor holds: `derived_actor_id`)
+    fetch the learner's current weights (its queryable), bounded by weights_wait_s while a learner is alive
     wait until the replay server is alive
     while not stopped:
         wait while the replay server's rate limiter asks actors to hold back
@@ -14,31 +16,39 @@ Call loop::
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 import numpy as np
 import zenoh
 
 from common.envs import EnvSpec, env_spec, make_env
 from common.messages import (
+    MAX_ACTOR_ID,
     Control,
     Episodes,
     MessageError,
     Stats,
     Weights,
     key_alive,
+    key_alive_all,
     key_control,
     key_episodes,
     key_stats,
     key_weights,
+    key_weights_latest,
 )
 from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
 from common.transport import via_shared_memory
-from common.validation import check_weights
+from common.validation import actor_ident, check_weights
+
+AUTO_ACTOR_ID_MIN = 1024  # derived ids: [1024, MAX_ACTOR_ID]; 0..1023 are left to explicit ids (`coop train`: 0..N-1)
+LEARNER_GRACE_S = 1.0  # at start, how long to wait for a learner's liveliness token before acting without weights
+ASK_WEIGHTS_EVERY_S = 0.5  # while a live learner has not answered yet (it has not published its first weights)
 
 
 def executed_action_fn(env) -> Callable[[np.ndarray], np.ndarray]:
@@ -53,10 +63,15 @@ def executed_action_fn(env) -> Callable[[np.ndarray], np.ndarray]:
 
 
 class WeightsSlot:
-    """Holds the newest decoded `Weights`; written by the Zenoh callback thread, read by the stepping loop.
+    """Holds the newest decoded `Weights`; written by Zenoh callback threads (broadcasts, query replies), read by the
+    stepping loop. The newest is by `Weights.order`: the newest learner incarnation and, within it, the highest
+    version, so a restarted learner (a newer incarnation) is followed whatever its versions, and a late message of an
+    older incarnation, or an older version, is not adopted (counted in `stale`).
+
     `on_sample` never raises: a rejected message is counted by reason in `rejections`. With `spec`, weights are
-    validated against the run's environment (`common.validation.check_weights`: dimensions, max_action, no absurd
-    version jump); with only `in_dim` / `out_dim`, their shape is."""
+    validated against the run's environment (`common.validation.check_weights`: dimensions, max_action, an
+    incarnation not from the future, no absurd version jump within an incarnation); with only `in_dim` / `out_dim`,
+    their shape is."""
 
     def __init__(
         self,
@@ -64,13 +79,21 @@ class WeightsSlot:
         out_dim: int | None = None,
         rejections: Rejections | None = None,
         spec: EnvSpec | None = None,
+        clock: Callable[[], float] = time.time,
+        log: Callable[[str], None] | None = None,
     ) -> None:
         self.in_dim, self.out_dim = in_dim, out_dim  # when given, weights of another shape are rejected
         self.spec = spec
+        self.clock = clock  # wall clock, for the incarnation's start-time check
+        self._log = log
         self._latest: Weights | None = None
+        self._lock = threading.Lock()  # two callback threads (broadcast, query reply) may race to adopt
         self.rejections = rejections or Rejections("actor")
         self.received = 0
+        self.stale = 0  # well-formed weights not adopted: an older version, or an older learner incarnation
         self.via_shm = 0  # of those received, how many arrived in Zenoh shared memory
+        self.holding = threading.Event()  # set when the first weights are adopted
+        self.held_at: float | None = None  # time.monotonic() of that moment
         self.on_sample = guarded(self._on_sample, self.rejections, "weights")
 
     @property
@@ -81,56 +104,104 @@ class WeightsSlot:
         if via_shared_memory(sample.payload):
             self.via_shm += 1
         w = Weights.decode(sample.payload.to_bytes())
-        latest = self._latest
-        if self.spec is not None:
-            check_weights(w, self.spec, None if latest is None else latest.policy_version)
         if (self.in_dim is not None and w.layers[0][0].shape[1] != self.in_dim) or (
             self.out_dim is not None and w.layers[-1][0].shape[0] != self.out_dim
         ):
             # a policy for another environment: acting with it would fail
             raise MessageError("layers: input or output size is not this environment's", reason="layers.mismatch")
-        if latest is None or w.policy_version > latest.policy_version:
-            self._latest = w  # a single reference assignment: atomic under the GIL
-        self.received += 1
+        with self._lock:
+            latest = self._latest
+            if self.spec is not None:
+                check_weights(w, self.spec, None if latest is None else latest.policy_version,
+                              0 if latest is None else latest.incarnation, now_s=self.clock())
+            self.received += 1
+            if latest is not None and w.order <= latest.order:
+                self.stale += 1
+                return
+            if latest is None:
+                self.held_at = time.monotonic()
+            self._latest = w  # a single reference assignment: the stepping loop reads it without the lock
+        if latest is None:
+            self.holding.set()
+        elif w.incarnation != latest.incarnation and self._log is not None:
+            self._log(f"following learner incarnation {w.incarnation} at version {w.policy_version} (was incarnation "
+                      f"{latest.incarnation} at version {latest.policy_version})")
 
     @property
     def latest(self) -> Weights | None:
         return self._latest
 
 
-def actor_seed_words(seed: int, actor_id: int, incarnation: int = 0) -> list[int]:
+def derived_actor_id(zid: str, taken: Collection[int], lo: int = AUTO_ACTOR_ID_MIN, hi: int = MAX_ACTOR_ID) -> int:
+    """The id of an actor started without --actor-id: the first candidate hashed from its Zenoh session id `zid`
+    (attempt 0, 1, ...) that no live actor holds (`taken`), in [lo, hi]; after 64 taken candidates, the next free id
+    from the first one on. Distinct sessions start from independent candidates, so actors on machines that know
+    nothing of each other rarely even try the same id, and the liveliness check skips the ones in use."""
+    span = hi - lo + 1
+    first = None
+    for attempt in range(64):
+        h = int.from_bytes(hashlib.blake2b(f"{zid}/{attempt}".encode(), digest_size=8).digest(), "little")
+        cand = lo + h % span
+        first = cand if first is None else first
+        if cand not in taken:
+            return cand
+    for k in range(span):
+        cand = lo + (first - lo + k) % span
+        if cand not in taken:
+            return cand
+    raise RuntimeError(f"actor_id: all {span} derivable ids [{lo}, {hi}] are held by live actors")
+
+
+def session_salt(zid: str) -> int:
+    """A 64-bit number from the Zenoh session id, mixed into the seeds of an actor with a derived id: an id freed by a
+    dead actor and taken again by a later one does not bring back its predecessor's episodes."""
+    return int.from_bytes(hashlib.blake2b(zid.encode(), digest_size=8, person=b"coop-seed").digest(), "little")
+
+
+def actor_seed_words(seed: int, actor_id: int, incarnation: int = 0, salt: int | None = None) -> list[int]:
     """The actor's RNG seed. Incarnation 0 keeps the original (seed, actor_id); a restarted actor (incarnation k > 0)
-    gets a stream of its own, so it does not replay its predecessor's exploration noise."""
+    gets a stream of its own, so it does not replay its predecessor's exploration noise. An actor with a derived id
+    also mixes in its session's `salt` (`session_salt`)."""
+    if salt is not None:
+        return [seed, actor_id, incarnation, salt]
     return [seed, actor_id] if incarnation == 0 else [seed, actor_id, incarnation]
 
 
-def first_reset_seed(seed: int, actor_id: int, incarnation: int = 0) -> int:
+def first_reset_seed(seed: int, actor_id: int, incarnation: int = 0, salt: int | None = None) -> int:
     """Seed of the first environment reset (later resets continue each env's own generator)."""
     base = seed * 1_000_003 + actor_id * 1000
-    if incarnation == 0:
+    if incarnation == 0 and salt is None:
         return base
-    return int(np.random.SeedSequence([seed, actor_id, incarnation]).generate_state(1)[0]) % (2**31 - 1)
+    words = [seed, actor_id, incarnation] + ([] if salt is None else [salt])
+    return int(np.random.SeedSequence(words).generate_state(1)[0]) % (2**31 - 1)
 
 
 class ActorProcess:
     def __init__(self, cfgs: dict, session: zenoh.Session, run_id: str, stop: threading.Event) -> None:
+        self._t_start = time.monotonic()
         self.run_cfg, self.env_cfg, self.cfg = cfgs["run"], cfgs["env"], cfgs["actor"]
         self.session = session
         self.run_id = run_id
         self.stop = stop
-        self.ident = str(self.cfg.actor_id)
+        self.actor_id, salt = self._take_id()
+        self.ident = str(self.actor_id)
         opts = self.env_cfg.env_options()
         if self.cfg.grasp_start_prob > 0.0:  # training episodes only (checked against the env by config.resolve)
             opts["grasp_start_prob"] = self.cfg.grasp_start_prob
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
         self._executed = [executed_action_fn(env) for env in self.envs]
         self.spec = env_spec(self.envs[0])
-        self.rng = np.random.default_rng(actor_seed_words(self.run_cfg.seed, self.cfg.actor_id, self.cfg.incarnation))
+        seed, inc = self.run_cfg.seed, self.cfg.incarnation
+        self.rng = np.random.default_rng(actor_seed_words(seed, self.actor_id, inc, salt))
+        self._first_seed = first_reset_seed(seed, self.actor_id, inc, salt)
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
         self.weights = WeightsSlot(
-            self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections, spec=self.spec
+            self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections, spec=self.spec,
+            log=lambda line: self._say(f"[actor {self.ident}] {line}"),
         )
         self.policy: NumpyPolicy | None = None
+        self._policy_weights: Weights | None = None  # the Weights `policy` was built from
+        self._learner_alive = threading.Event()
         self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
         self._flow_open.set()
         self._replay_alive = threading.Event()
@@ -153,8 +224,82 @@ class ActorProcess:
             session.liveliness().declare_subscriber(
                 key_alive(run_id, "replay"), guarded(self._on_replay_alive, rej, "liveliness"), history=True
             ),
+            session.liveliness().declare_subscriber(
+                key_alive(run_id, "learner"), guarded(self._on_learner_alive, rej, "liveliness"), history=True
+            ),
         ]
         self._token = session.liveliness().declare_token(key_alive(run_id, "actor", self.ident))
+
+    # ------------------------------------------------------------------ identity, first weights
+    def _take_id(self) -> tuple[int, int | None]:
+        """(actor id, seed salt): --actor-id when given (no salt: seeds as before), else `derived_actor_id` from this
+        session's Zenoh id, skipping the ids of the run's live actors (asked through liveliness), salted seeds."""
+        if self.cfg.actor_id >= 0:
+            return self.cfg.actor_id, None
+        zid = str(self.session.zid())
+        taken: set[int] = set()
+        for reply in self.session.liveliness().get(key_alive_all(self.run_id, "actor"), timeout=2.0):
+            if reply.ok is not None:
+                try:
+                    taken.add(actor_ident(str(reply.ok.key_expr)))
+                except MessageError:
+                    pass  # a token that is no actor's holds no id
+        actor_id = derived_actor_id(zid, taken)
+        self._say(f"[actor {actor_id}] id {actor_id} derived from Zenoh session {zid} ({len(taken)} other actor(s) "
+                  "alive in the run); pass --actor-id to choose one")
+        return actor_id, session_salt(zid)
+
+    def _on_learner_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._learner_alive.set()
+        else:
+            self._learner_alive.clear()
+
+    def _ask_weights(self, timeout: float) -> None:
+        """One query to the learner's weights/latest; its reply goes through the weights slot like a broadcast."""
+        replies = self.session.get(key_weights_latest(self.run_id), timeout=timeout,
+                                   consolidation=zenoh.ConsolidationMode.NONE)  # each answer to the slot's ordering
+        for reply in replies:
+            if reply.ok is not None:
+                self.weights.on_sample(reply.ok)
+
+    def fetch_weights(self) -> bool:
+        """Before the first episode: the learner's current weights, so that episode already acts with them. Asks the
+        learner's queryable (and takes broadcasts) while a learner is alive, for at most weights_wait_s; with no
+        learner alive after LEARNER_GRACE_S it goes on at once. True when the actor holds weights; says in its log
+        which it was, once."""
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.weights_wait_s
+        grace = t0 + min(self.cfg.weights_wait_s, LEARNER_GRACE_S)
+        next_ask = t0
+        while self.weights.latest is None and not self.stop.is_set():
+            now = time.monotonic()
+            if now >= deadline or (not self._learner_alive.is_set() and now >= grace):
+                break
+            if self._learner_alive.is_set() and now >= next_ask:
+                self._ask_weights(timeout=max(0.05, min(2.0, deadline - now)))
+                next_ask = time.monotonic() + ASK_WEIGHTS_EVERY_S
+                continue
+            self.weights.holding.wait(max(0.0, min(0.05, deadline - now)))
+        w = self.weights.latest
+        if w is not None:
+            held = self.weights.held_at
+            self._say(f"[actor {self.ident}] holding weights version {w.policy_version} of learner incarnation "
+                      f"{w.incarnation}, {held - self._t_start:.2f} s after start (waited {max(0.0, held - t0):.2f} s "
+                      "for them)")
+        elif not self.stop.is_set():
+            why = ("no learner alive" if not self._learner_alive.is_set()
+                   else f"no weights from the learner within {self.cfg.weights_wait_s:g} s (--weights-wait-s)")
+            self._say(f"[actor {self.ident}] {why}: acting at random until its first broadcast")
+        return w is not None
+
+    @staticmethod
+    def _say(line: str) -> None:
+        """Print one line; a broken stdout (the launcher died and took the pipe) is not an error."""
+        try:
+            print(line, flush=True)
+        except (OSError, ValueError):
+            pass
 
     # ------------------------------------------------------------------ callbacks
     def _on_replay_stats(self, sample: zenoh.Sample) -> None:
@@ -179,8 +324,9 @@ class ActorProcess:
     # ------------------------------------------------------------------ acting
     def _refresh_policy(self) -> None:
         w = self.weights.latest
-        if w is not None and (self.policy is None or w.policy_version != self.policy.version):
+        if w is not None and w is not self._policy_weights:  # a new incarnation may repeat a version number
             self.policy = NumpyPolicy(w)
+            self._policy_weights = w
 
     def act(self, obs: np.ndarray, goal: np.ndarray, noise: EpisodeNoise, t: int) -> np.ndarray:
         """explore(pi(o, g)) with step t's pre-drawn noise; uniform random actions until the first weights arrive.
@@ -219,7 +365,7 @@ class ActorProcess:
                 ret[i] += r
         self._step_time += time.monotonic() - t0
         success = np.array([float(info.get("is_success", 0.0)) for info in infos], np.float32)
-        return Episodes(self.cfg.actor_id, version, obs, ag, g, acts, success, np.array(ret, np.float32))
+        return Episodes(self.actor_id, version, obs, ag, g, acts, success, np.array(ret, np.float32))
 
     def wait_until_replay_alive(self, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -229,6 +375,7 @@ class ActorProcess:
         return self._replay_alive.is_set()
 
     def run(self) -> None:
+        self.fetch_weights()
         if not self.wait_until_replay_alive(self.run_cfg.start_timeout_s):
             if self.stop.is_set():
                 return
@@ -249,7 +396,7 @@ class ActorProcess:
                     pass
             if self.stop.is_set():
                 break
-            seed = first_reset_seed(self.run_cfg.seed, self.cfg.actor_id, self.cfg.incarnation) if first else None
+            seed = self._first_seed if first else None
             first = False
             self.step_round(seed)
 
@@ -275,7 +422,10 @@ class ActorProcess:
             "stepping_steps_per_s": self.env_steps / max(1e-9, self._step_time),
             "success": float(np.mean(self._success)) if self._success else float("nan"),
             "policy_version": self.policy.version if self.policy is not None else 0,
+            "incarnation": self._policy_weights.incarnation if self._policy_weights is not None else 0,
+            "start_weights_s": None if self.weights.held_at is None else self.weights.held_at - self._t_start,
             "weights_rejected": self.weights.rejected,
+            "weights_stale": self.weights.stale,
             **self.rejections.stats_values(),
             "weights_via_shm": self.weights.via_shm,
             "flow_waits": self.flow_waits,

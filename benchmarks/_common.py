@@ -209,6 +209,7 @@ def default_cfgs(env_id: str = FETCH_PUSH, seed: int = 0) -> dict:
     cfgs = resolve(COMPONENT_SECTIONS["train"])
     cfgs["env"].env = env_id
     cfgs["run"].seed = seed
+    cfgs["actor"].actor_id = 0  # `coop train` passes explicit ids: the seeds stay reproducible
     return cfgs
 
 

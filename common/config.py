@@ -17,6 +17,8 @@ from typing import Any
 import tomli_w
 import tomllib
 
+from common.messages import MAX_ACTOR_ID
+
 
 def _f(default: Any, help: str, **kw: Any) -> Any:
     if isinstance(default, list):
@@ -156,7 +158,13 @@ class ZenohConfig:
 class ActorConfig:
     """An actor process: environments, exploration, reporting."""
 
-    actor_id: int = _f(0, "Index of this actor (seeds, keys and stats).")
+    actor_id: int = _f(
+        -1,
+        "Id of this actor (seeds, keys and stats), in [0, 65535]. -1 (the default of `coop actor`): derived from the "
+        "Zenoh session's id, in [1024, 65535], skipping ids whose liveliness token is alive in the run, so actors "
+        "started on several machines without coordination do not collide; seeds then derive from the session id too. "
+        "`coop train` passes 0..N-1.",
+    )
     incarnation: int = _f(
         0,
         "How many times this actor id was started before in this run (`coop train` counts them): seeds derive from "
@@ -170,6 +178,12 @@ class ActorConfig:
     noise_eps: float = _f(0.2, "Gaussian exploration noise, as a fraction of the action bound.")
     random_eps: float = _f(0.3, "Probability of a uniformly random action instead of the policy's.")
     stats_every_s: float = _f(1.0, "Seconds between actor stats messages.")
+    weights_wait_s: float = _f(
+        10.0,
+        "At start, how long the actor waits for the learner's current weights (asking the learner's queryable) before "
+        "its first episode, while a learner is alive; with none alive (or none answering in time) it acts at random "
+        "until the first broadcast, as it says in its log. 0: no wait.",
+    )
     grasp_start_prob: float = _f(
         0.0,
         "robosuite:Lift / robosuite:TwoArmLift: probability that a training episode starts grasped (Lift: the cube "
@@ -179,6 +193,10 @@ class ActorConfig:
 
     def validate(self) -> None:
         _positive(self, "envs_per_actor")
+        if not -1 <= self.actor_id <= MAX_ACTOR_ID:
+            raise ConfigError(f"actor_id: must be in [0, {MAX_ACTOR_ID}] (or -1: derived), got {self.actor_id}")
+        if self.weights_wait_s < 0:
+            raise ConfigError(f"weights_wait_s: must be >= 0, got {self.weights_wait_s}")
         if self.incarnation < 0:
             raise ConfigError(f"incarnation: must be >= 0, got {self.incarnation}")
         if not 0.0 <= self.grasp_start_prob <= 1.0:

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import functools
 import math
+import secrets
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -30,6 +32,8 @@ MAX_NDIM = 4  # our arrays have at most 3 dims
 MAX_ELEMENTS = 1 << 40  # product of an array's non-zero dims: numpy cannot build much bigger shapes even when empty
 MAX_POLICY_VERSION = 2**31 - 1  # 20 broadcasts a second for 3 years; anything above is no learner's counter
 MAX_ACTOR_ID = 2**16 - 1
+MAX_INCARNATION = 2**63 - 1  # a learner incarnation id (`new_incarnation`): 42 bits of milliseconds, 21 random bits
+INCARNATION_RANDOM_BITS = 21
 MAX_ABS_WEIGHT = 1e4  # a trained actor's weights are O(1); 1e4 keeps a 3-layer forward pass far from float32 overflow
 MAX_STATS_VALUES = 256
 MAX_TEXT = 1024  # longest string in stats values, names and control reasons
@@ -91,6 +95,12 @@ def key_sample(run_id: str) -> str:
 def key_weights(run_id: str) -> str:
     """The learner puts `Weights` here; actors subscribe."""
     return _key(run_id, "weights")
+
+
+def key_weights_latest(run_id: str) -> str:
+    """The learner's queryable: a query (no payload) gets the newest `Weights` the learner published, so an actor that
+    joins between two broadcasts acts with current weights at once."""
+    return _key(run_id, "weights", "latest")
 
 
 def key_stats(run_id: str, role: str, ident: str | int = "0") -> str:
@@ -371,11 +381,29 @@ class Batches:
 
 
 # -------------------------------------------------------------------------------------------------------- weights
+def new_incarnation(previous: int = 0, now_s: float | None = None, rand: int | None = None) -> int:
+    """A learner incarnation id, made at each start (or resume) of a learner: the start time in Unix milliseconds in
+    the high bits, `INCARNATION_RANDOM_BITS` random bits below (two learners started in the same millisecond still
+    differ), and above `previous` (the incarnation of the checkpoint resumed from, so a clock that stepped back does
+    not make a resumed learner older than its predecessor). Ids order by start time: actors follow the newest."""
+    now_s = time.time() if now_s is None else now_s
+    rand = secrets.randbits(INCARNATION_RANDOM_BITS) if rand is None else rand
+    stamped = (max(0, int(now_s * 1000)) << INCARNATION_RANDOM_BITS) | (rand & ((1 << INCARNATION_RANDOM_BITS) - 1))
+    return min(MAX_INCARNATION, max(stamped, previous + 1))
+
+
+def incarnation_started_s(incarnation: int) -> float:
+    """The Unix time (seconds) an incarnation id of `new_incarnation` says its learner started."""
+    return (incarnation >> INCARNATION_RANDOM_BITS) / 1000.0
+
+
 @dataclass
 class Weights:
     """The actor network and normaliser statistics, enough to act without torch.
 
     layers: [(W [out, in], b [out]), ...] of the MLP (ReLU between, tanh at the end, scaled by max_action).
+    incarnation: the publishing learner's incarnation id (`new_incarnation`; 0: none, e.g. weights read from a
+    checkpoint); policy_version counts within it. Receivers order weights by `order`: (incarnation, policy_version).
     """
 
     policy_version: int
@@ -387,11 +415,18 @@ class Weights:
     max_action: float = 1.0
     clip_obs: float = 200.0
     clip_range: float = 5.0
+    incarnation: int = 0
+
+    @property
+    def order(self) -> tuple[int, int]:
+        """What receivers follow: the newest incarnation and, within it, the highest version."""
+        return (self.incarnation, self.policy_version)
 
     def encode(self) -> bytes:
         return _encode(
             "weights",
             {
+                "incarnation": int(self.incarnation),
                 "policy_version": int(self.policy_version),
                 "layers": [[pack_array(np.asarray(w, np.float32)), pack_array(np.asarray(b, np.float32))] for w, b in self.layers],
                 **{
@@ -407,9 +442,11 @@ class Weights:
     @classmethod
     @_only_message_errors("weights")
     def decode(cls, payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Weights:
-        """Besides structure: policy_version in [1, MAX_POLICY_VERSION], layer values within +-MAX_ABS_WEIGHT,
-        normaliser std > 0, max_action / clip_obs / clip_range finite and > 0 (all finite)."""
+        """Besides structure: incarnation in [0, MAX_INCARNATION], policy_version in [1, MAX_POLICY_VERSION], layer
+        values within +-MAX_ABS_WEIGHT, normaliser std > 0, max_action / clip_obs / clip_range finite and > 0 (all
+        finite)."""
         o = _decode(payload, "weights", max_bytes)
+        incarnation = _int_in(o, "incarnation", 0, MAX_INCARNATION)
         version = _int_in(o, "policy_version", 1, MAX_POLICY_VERSION)
         raw_layers = _req(o, "layers", list)
         if not raw_layers:
@@ -444,6 +481,7 @@ class Weights:
             max_action=_positive_finite(o, "max_action"),
             clip_obs=_positive_finite(o, "clip_obs"),
             clip_range=_positive_finite(o, "clip_range"),
+            incarnation=incarnation,
         )
 
 

@@ -17,8 +17,8 @@ Roles and what each may do (everything else is denied):
 
 | role    | puts                                   | subscribes to / queries                                 |
 | ------- | -------------------------------------- | ------------------------------------------------------- |
-| actor   | episodes, its stats, its liveliness    | weights, control, replay stats, replay liveliness        |
-| learner | weights, control, its stats, liveliness| sample (the only role that may query it), actors' liveliness |
+| actor   | episodes, its stats, its liveliness    | weights, control, replay stats; the newest weights (query weights/latest); replay, learner and actor liveliness |
+| learner | weights, control, its stats, liveliness; weights/latest replies (the only role that may answer it) | sample (the only role that may query it), actors' liveliness |
 | replay  | its stats, its liveliness; sample replies | episodes, control, learner stats                      |
 | status  | nothing                                | every stats and liveliness key of the run               |
 """
@@ -40,17 +40,23 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("ingress", ["put"], ["episodes", "stats/actor/*"]),
         ("ingress", ["liveliness_token"], ["alive/actor/*"]),
         ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0"]),
-        ("ingress", _LIVE, ["alive/replay/0"]),
+        ("ingress", ["query"], ["weights/latest"]),
+        ("ingress", _LIVE, ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
         ("egress", ["put"], ["weights", "control", "stats/replay/0"]),
-        ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
+        ("egress", ["reply"], ["weights/latest"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
         ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*", "stats/**"]),
+        ("egress", ["declare_queryable"], ["weights/latest"]),
     ],
     "learner": [
         ("ingress", ["put"], ["weights", "control", "stats/learner/0"]),
         ("ingress", ["query"], ["sample"]),
+        ("ingress", ["declare_queryable"], ["weights/latest"]),
+        ("ingress", ["reply"], ["weights/latest"]),
         ("ingress", ["liveliness_token"], ["alive/learner/0"]),
         ("ingress", _LIVE, ["alive/actor/*", "alive/learner/0", "alive/replay/0"]),
         ("egress", ["reply"], ["sample"]),
+        ("egress", ["query"], ["weights/latest"]),
         ("egress", ["liveliness_token", "reply"], ["alive/actor/*", "alive/learner/0", "alive/replay/0"]),
         ("egress", ["declare_subscriber"], ["weights", "control", "stats/learner/0", "stats/**"]),
         ("egress", ["declare_queryable"], ["sample"]),

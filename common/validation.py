@@ -10,14 +10,27 @@ for a version from the future) and leave the message untouched; the receiver cou
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from common.envs import EnvSpec
-from common.messages import MAX_ACTOR_ID, MAX_POLICY_VERSION, Batches, Episodes, MessageError, Weights
+from common.messages import (
+    MAX_ACTOR_ID,
+    MAX_POLICY_VERSION,
+    Batches,
+    Episodes,
+    MessageError,
+    Weights,
+    incarnation_started_s,
+)
 
 ACTION_TOLERANCE = 1e-5  # relative: actors clip to max_action in float32, so a legal action exceeds it by rounding only
 MAX_VERSION_JUMP = 10_000  # one broadcast moves the version by 1; an actor that has weights never sees a jump this big
+# A learner incarnation says when its learner started; one that starts this far in the receiver's future is no real
+# learner's (clocks of a run's machines agree within seconds under NTP), and a far-future one would hide every later
+# learner from the actors for good.
+MAX_INCARNATION_LEAD_S = 300.0
 
 
 def _err(field: str, kind: str, text: str) -> MessageError:
@@ -72,10 +85,19 @@ def check_episodes(
         )
 
 
-def check_weights(w: Weights, spec: EnvSpec, latest_version: int | None = None) -> None:
+def check_weights(
+    w: Weights,
+    spec: EnvSpec,
+    latest_version: int | None = None,
+    latest_incarnation: int = 0,
+    now_s: float | None = None,
+) -> None:
     """Weights for this run's environment: input obs_dim + goal_dim, output act_dim, normaliser sizes, max_action
-    equal to the environment's; policy_version not more than MAX_VERSION_JUMP ahead of `latest_version` (the
-    receiver's current one, when it has one)."""
+    equal to the environment's; an incarnation that started at most MAX_INCARNATION_LEAD_S after `now_s` (default:
+    this clock); within the receiver's incarnation `latest_incarnation`, a policy_version not more than
+    MAX_VERSION_JUMP ahead of `latest_version` (the receiver's current one, when it has one). A newer incarnation's
+    versions count afresh (a learner restarted without resume, or from an older checkpoint), so they are not compared
+    with the old one's; an older incarnation's weights pass here and the receiver does not adopt them (stale)."""
     in_dim, out_dim = w.layers[0][0].shape[1], w.layers[-1][0].shape[0]
     if in_dim != spec.obs_dim + spec.goal_dim or out_dim != spec.act_dim:
         raise _err("layers", "mismatch", f"a {in_dim} -> {out_dim} policy; this run's is "
@@ -84,7 +106,14 @@ def check_weights(w: Weights, spec: EnvSpec, latest_version: int | None = None) 
         raise _err("obs_mean", "mismatch", f"normaliser sizes {w.obs_mean.shape}, {w.goal_mean.shape}")
     if not math.isclose(w.max_action, spec.max_action, rel_tol=1e-6):
         raise _err("max_action", "mismatch", f"{w.max_action:g} where the environment's is {spec.max_action:g}")
-    if latest_version is not None and w.policy_version > latest_version + MAX_VERSION_JUMP:
+    now_s = time.time() if now_s is None else now_s
+    started = incarnation_started_s(w.incarnation)
+    if started > now_s + MAX_INCARNATION_LEAD_S:
+        raise _err("incarnation", "ahead", f"{w.incarnation} says its learner starts {started - now_s:.0f} s from now "
+                   f"(at most {MAX_INCARNATION_LEAD_S:g} s of clock difference are believed)")
+    if latest_version is not None and w.incarnation == latest_incarnation and (
+        w.policy_version > latest_version + MAX_VERSION_JUMP
+    ):
         raise _err("policy_version", "ahead", f"{w.policy_version} jumps more than {MAX_VERSION_JUMP} past "
                    f"{latest_version}")
 

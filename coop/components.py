@@ -109,7 +109,8 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
             status_fn = None
         learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
         try:
-            _say(f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir}")
+            _say(f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir} "
+                 f"incarnation={learner.incarnation}")
             learner.run()
         finally:
             source.close()

@@ -2,7 +2,7 @@
 
 Call loop::
 
-    publish weights (version 1)
+    publish weights (version 1 of a new incarnation; the newest weights also answer queries on weights/latest)
     until the replay server reports total_env_steps:
         batch = source.next_batch()        # prefetched, never a round trip
         update normaliser from the batch; [synergy: r_int with f_joint, f_joint's step, r += lambda * bonus]
@@ -39,6 +39,8 @@ from common.messages import (
     key_control,
     key_stats,
     key_weights,
+    key_weights_latest,
+    new_incarnation,
 )
 from common.normalizer import Normalizer, normalize
 from common.policy import NumpyPolicy
@@ -272,16 +274,28 @@ class Learner:
         self.checkpoints = CheckpointStore(self.run_dir / "checkpoints", self.cfg.keep_checkpoints)
         self.cadence = Cadence(self.cfg.checkpoint_every, self.cfg.checkpoint_every_s)
         self.lease = VersionLease(self.checkpoints.dir / "policy_version.lease")
+        self._resumed_incarnation = 0
         if self.cfg.resume:
             self._load(self.run_dir / "checkpoints" / "latest.pt")
-        # Above every version a predecessor may have published (actors take only higher ones): VersionLease.
+        # Above every version a predecessor in this run directory may have published: VersionLease. (Actors follow a
+        # new incarnation whatever its versions; the lease keeps versions rising within a run directory, which the
+        # replay server's version checks and the policy-lag figures read.)
         self.policy_version = max(self.policy_version, self.lease.granted)
+        # This start's incarnation (common.messages.new_incarnation): newer than every earlier learner's, including
+        # the one of the checkpoint resumed from, so actors follow this learner whatever its versions.
+        self.incarnation = new_incarnation(previous=self._resumed_incarnation)
         self.cadence.reset(self.updates, time.monotonic())
         self._weights_pub = session.declare_publisher(key_weights(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "learner"))
-        self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
         # What the learner turned away: batch replies (its source's), liveliness tokens.
         self.rejections = getattr(source, "rejections", None) or Rejections("learner")
+        # The newest encoded Weights, for actors that join between two broadcasts (declared before the liveliness
+        # token: an actor that sees the learner alive finds the queryable too).
+        self._latest_weights: bytes | None = None
+        self._weights_queryable = session.declare_queryable(
+            key_weights_latest(run_id), guarded(self._on_weights_query, self.rejections, "weights_query")
+        )
+        self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
         self.actors = ActorsAlive(session, run_id, self.rejections)
         self.replay = ReplayWatch(session, run_id) if replay_status_fn is None else None
         self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes, self.run_cfg.seed + 10_000)
@@ -299,14 +313,23 @@ class Learner:
             max_action=self.spec.max_action,
             clip_obs=self.cfg.clip_obs,
             clip_range=self.cfg.clip_range,
+            incarnation=self.incarnation,
         )
 
     def publish_weights(self) -> Weights:
         self.policy_version += 1
         self.lease.reserve(self.policy_version)
         w = self.current_weights()
-        self._weights_pub.put(w.encode())
+        payload = w.encode()
+        self._latest_weights = payload  # one reference assignment: the queryable's thread reads it
+        self._weights_pub.put(payload)
         return w
+
+    def _on_weights_query(self, query: zenoh.Query) -> None:
+        """Answer a query on weights/latest with the newest weights published (nothing before the first)."""
+        payload = self._latest_weights
+        if payload is not None:
+            query.reply(key_weights_latest(self.run_id), payload)
 
     def _make_synergy(self) -> SynergyReward | None:
         """The synergy reward of LearnerConfig.synergy (None when off); the estimator file must match the run."""
@@ -560,6 +583,7 @@ class Learner:
         values = {
             "updates": self.updates,
             "policy_version": self.policy_version,
+            "incarnation": self.incarnation,
             "env_steps": self.env_steps,
             "total_env_steps": self.run_cfg.total_env_steps,
             "eval_success": self.last_eval_success,
@@ -611,6 +635,7 @@ class Learner:
             "launch_time": self.run_cfg.launch_time,
             "launch_offset_s": self.launch_offset_s,
             "restarts": self.restarts,
+            "incarnation": self.incarnation,
             "saved_at": time.time(),
         }
 
@@ -647,6 +672,7 @@ class Learner:
         # the run had when it stopped.
         self.launch_offset_s = float(state.get("launch_offset_s", 0.0)) if same_launch else self.elapsed_offset
         self.restarts = int(state.get("restarts", 0))
+        self._resumed_incarnation = int(state.get("incarnation", 0))
 
     def close(self) -> None:
         self.evaluator.close(timeout=2.0 if self.stop.is_set() else 10.0)
@@ -654,7 +680,7 @@ class Learner:
         self.actors.close()
         if self.replay is not None:
             self.replay.close()
-        for e in (self._weights_pub, self._stats_pub, self._token):
+        for e in (self._weights_queryable, self._weights_pub, self._stats_pub, self._token):
             try:
                 e.undeclare()
             except Exception:  # noqa: BLE001

@@ -28,6 +28,7 @@ from common.messages import (
     key_sample,
     key_stats,
     key_weights,
+    key_weights_latest,
 )
 from common.transport import free_tcp_port, open_session
 from common.trust import (
@@ -239,6 +240,11 @@ def test_deploy_configs_a_router_between_every_role(tmp_path, tiny_spec):
 
         wait_until(weights_arrive, interval=0.1, what="the learner's weights at the actor, through the router")
         assert not server.stop_event.is_set()
+        # a late actor asks for the newest weights; the learner answers through the router
+        newest = _weights(obs_dim=4, goal_dim=3).encode()
+        learner.declare_queryable(key_weights_latest(RUN), lambda q: q.reply(key_weights_latest(RUN), newest))
+        wait_until(lambda: [r.ok.payload.to_bytes() for r in actor.get(key_weights_latest(RUN), timeout=2.0)
+                            if r.ok is not None] == [newest], interval=0.1, what="the newest weights, asked for")
 
 
 def test_a_second_learner_or_replay_server_of_a_live_run_refuses_to_start(zenoh_pair, tiny_spec):
@@ -279,3 +285,38 @@ def test_a_status_view_hears_every_components_publisher(tmp_path, tiny_spec):
             return heard["run"] == heard["any"] == {"actor", "learner", "replay"}
 
         wait_until(all_heard, interval=0.1, what="every role's stats at the status view")
+
+
+def test_actors_may_ask_for_the_newest_weights_and_only_the_learner_may_answer(tmp_path, tiny_spec):
+    """weights/latest: an actor's query reaches the learner's queryable and its reply comes back; the same queryable
+    declared with an actor's, the replay server's or a status view's credentials answers nobody; a status view may
+    not ask. Actors also hear the learner's and each other's liveliness (the start-up wait, derived ids)."""
+    with Run(tmp_path, tiny_spec) as run:
+        actor, other_actor, learner, status, replay = (
+            run.session(r) for r in ("actor", "actor", "learner", "status", "replay"))
+        forged = _weights(obs_dim=4, goal_dim=3)
+        forged.policy_version = 99
+        key = key_weights_latest(RUN)
+        for impostor in (other_actor, status, replay):
+            impostor.declare_queryable(key, lambda q: q.reply(key, forged.encode()))
+        good = _weights(obs_dim=4, goal_dim=3).encode()
+        learner.declare_queryable(key, lambda q: q.reply(key, good))
+        answers: list[bytes] = []
+
+        def answered() -> bool:
+            replies = actor.get(key, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE)  # every answer
+            answers[:] = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+            return bool(answers)
+
+        wait_until(answered, interval=0.1, what="the learner's answer to the actor")
+        assert answers == [good]  # one answer, the learner's; never the impostors' version 99
+        asker = run.session("status")  # not the impostor status session: its own queryable would answer it locally
+        assert [r.ok for r in asker.get(key, timeout=1.0) if r.ok is not None] == []
+        tokens = [learner.liveliness().declare_token(key_alive(RUN, "learner")),
+                  other_actor.liveliness().declare_token(key_alive(RUN, "actor", 4242))]
+        wait_until(lambda: len([r for r in actor.liveliness().get(key_alive(RUN, "learner"), timeout=1.0) if r.ok]) == 1,
+                   what="the learner's token at the actor")
+        wait_until(lambda: {str(r.ok.key_expr) for r in actor.liveliness().get(key_alive_all(RUN, "actor"), timeout=1.0)
+                            if r.ok} == {key_alive(RUN, "actor", 4242)}, what="the other actor's token")
+        for t in tokens:
+            t.undeclare()

@@ -40,6 +40,12 @@ def test_errors_name_the_field():
         resolve(["actor"], None, {"grasp_start_prob": 1.5})
     with pytest.raises(ConfigError, match="precision"):
         resolve(["learner"], _parse(["--precision", "fp8"]))
+    for bad in (-2, 65536):
+        with pytest.raises(ConfigError, match="actor_id"):
+            resolve(["actor"], None, {"actor_id": bad})
+    with pytest.raises(ConfigError, match="weights_wait_s"):
+        resolve(["actor"], _parse(["--weights-wait-s", "-1"], ("actor",)))
+    assert resolve(["actor"])["actor"].actor_id == -1  # not given: derived at start (`coop train` passes 0..N-1)
 
 
 def test_grasp_start_needs_a_robosuite_lift_task():

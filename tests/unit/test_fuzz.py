@@ -300,3 +300,41 @@ def test_absurd_arrays_are_counted_too():
     assert not svc.insert_payload(msgpack.packb(obj, use_bin_type=True))
     assert svc.rejections.counts() == {"episodes.actions.range": 20, "episodes.obs.dtype": 1, "episodes.obs.shape": 1}
     assert svc.buffer.episodes_inserted == 0
+
+
+def test_fuzz_weights_slot_follows_the_newest_incarnation_then_the_highest_version():
+    """Any interleaving of broadcasts from several learner incarnations (late, repeated, out of order): the slot
+    holds exactly what the rule says -- the greatest (incarnation, version) among the weights it accepted, a weights
+    message being refused only for a version jump of more than MAX_VERSION_JUMP within the incarnation it holds --
+    and never goes back to one it left behind."""
+    from types import SimpleNamespace
+
+    import zenoh
+
+    from common.messages import new_incarnation
+    from common.validation import MAX_VERSION_JUMP
+
+    now = 1.8e9
+    incarnations = [new_incarnation(now_s=now - 100 * k) for k in range(4)]
+    base = _weights()
+
+    @FUZZ
+    @given(st.lists(st.tuples(st.sampled_from(incarnations), st.integers(1, 3 * MAX_VERSION_JUMP)), min_size=1,
+                    max_size=30))
+    def fuzz(messages) -> None:
+        slot = WeightsSlot(spec=SPEC, clock=lambda: now)
+        slot.rejections._log = lambda line: None
+        model, refused, held = None, 0, []
+        for inc, version in messages:
+            base.incarnation, base.policy_version = inc, version
+            slot.on_sample(SimpleNamespace(payload=zenoh.ZBytes(base.encode())))
+            if model is not None and inc == model[0] and version > model[1] + MAX_VERSION_JUMP:
+                refused += 1
+            elif model is None or (inc, version) > model:
+                model = (inc, version)
+            held.append(slot.latest.order)
+        assert slot.latest.order == model and slot.rejected == refused
+        assert held == sorted(held)  # never back to an older incarnation or version
+        assert slot.received + slot.rejected == len(messages)
+
+    fuzz()

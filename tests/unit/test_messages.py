@@ -14,9 +14,12 @@ from common.messages import (
     ReplayStatus,
     Stats,
     Weights,
+    incarnation_started_s,
     key_alive,
     key_episodes,
     key_weights,
+    key_weights_latest,
+    new_incarnation,
     pack_array,
 )
 from tests.conftest import make_episodes
@@ -210,3 +213,33 @@ def test_control_reason_is_a_short_string():
     for reason in (7, ["x"], "r" * 2000):
         with pytest.raises(MessageError, match="reason"):
             Control.decode(_tamper(Control("stop").encode(), reason=reason))
+
+
+# ------------------------------------------------------------------------------------------- learner incarnations
+def test_weights_carry_the_learners_incarnation_and_order_by_it_first():
+    from common.messages import MAX_INCARNATION
+
+    w = _weights()
+    w.incarnation = new_incarnation(now_s=1.8e9, rand=5)
+    d = Weights.decode(w.encode())
+    assert d.incarnation == w.incarnation and d.order == (w.incarnation, 7)
+    assert Weights.decode(_tamper(w.encode(), incarnation=MAX_INCARNATION)).incarnation == MAX_INCARNATION
+    for bad, reason in ((None, "incarnation.missing"), ("1", "incarnation.type"), (True, "incarnation.type"),
+                        (1.5, "incarnation.type"), (-1, "incarnation.range"), (2**63, "incarnation.range")):
+        with pytest.raises(MessageError, match="incarnation") as info:
+            Weights.decode(_tamper(w.encode(), incarnation=bad))  # None: the field dropped
+        assert info.value.reason == reason
+    old, new = _weights(), _weights()
+    old.incarnation, old.policy_version = 100, 5000
+    new.incarnation, new.policy_version = 101, 1  # a restarted learner: newer, with a lower version
+    assert new.order > old.order
+
+
+def test_new_incarnations_order_by_start_time_and_never_go_back():
+    a = new_incarnation(now_s=1.8e9, rand=(1 << 21) - 1)
+    b = new_incarnation(now_s=1.8e9 + 0.001, rand=0)  # one millisecond later, whatever the random bits
+    assert b > a and incarnation_started_s(a) == pytest.approx(1.8e9) and incarnation_started_s(b) > incarnation_started_s(a)
+    assert new_incarnation(now_s=1.8e9, rand=1) != new_incarnation(now_s=1.8e9, rand=2)  # same millisecond: distinct
+    # resumed from a checkpoint whose incarnation is newer than this clock says (the clock stepped back): still newer
+    assert new_incarnation(previous=b, now_s=1.7e9) == b + 1
+    assert 0 < new_incarnation() < 2**63 and key_weights_latest("r1") == "coop/r1/weights/latest"

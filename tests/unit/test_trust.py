@@ -34,8 +34,19 @@ def test_access_control_allows_each_role_its_grants_only():
     assert allowed("actor", "ingress", "put") == {"coop/r1/episodes", "coop/r1/stats/actor/*"}
     assert allowed("learner", "ingress", "put") == {"coop/r1/weights", "coop/r1/control", "coop/r1/stats/learner/0"}
     assert allowed("learner", "ingress", "query") == {"coop/r1/sample"}
-    assert allowed("actor", "ingress", "query") == set() and allowed("status", "ingress", "put") == set()
+    assert allowed("actor", "ingress", "query") == {"coop/r1/weights/latest"}  # the newest weights, nothing else
+    assert allowed("status", "ingress", "put") == set() and allowed("status", "ingress", "query") == set()
+    assert allowed("replay", "ingress", "query") == set()
     assert allowed("replay", "ingress", "reply") == {"coop/r1/sample"}
+    # only the learner answers weights/latest, and only it may declare that queryable
+    assert allowed("learner", "ingress", "reply") == {"coop/r1/weights/latest"}
+    assert allowed("learner", "ingress", "declare_queryable") == {"coop/r1/weights/latest"}
+    for role in ("actor", "replay", "status"):
+        assert "coop/r1/weights/latest" not in allowed(role, "ingress", "reply") | allowed(role, "ingress", "declare_queryable")
+    assert allowed("actor", "egress", "reply") >= {"coop/r1/weights/latest"}
+    # actors hear the learner's and each other's liveliness (start-up wait; derived ids skip the live ones)
+    assert allowed("actor", "ingress", "liveliness_query") == {
+        "coop/r1/alive/replay/0", "coop/r1/alive/learner/0", "coop/r1/alive/actor/*"}
     assert {s["id"] for s in acl["subjects"]} == {f"{r}-by-{k}" for r in ROLES for k in ("username", "cert")}
 
 

@@ -7,8 +7,15 @@ import pytest
 
 from common.config import ReplayConfig
 from common.envs import EnvSpec
-from common.messages import Batches, Episodes, MessageError, ReplayStatus, Stats
-from common.validation import MAX_VERSION_JUMP, check_batches, check_episodes, check_weights, reported_version
+from common.messages import Batches, Episodes, MessageError, ReplayStatus, Stats, new_incarnation
+from common.validation import (
+    MAX_INCARNATION_LEAD_S,
+    MAX_VERSION_JUMP,
+    check_batches,
+    check_episodes,
+    check_weights,
+    reported_version,
+)
 from replay_server.service import ReplayService
 from tests.conftest import make_episodes, sparse_reward
 from tests.unit.test_messages import _weights
@@ -71,6 +78,29 @@ def test_weights_for_this_environment_only():
     w.policy_version = 20_000
     assert _reason(check_weights, w, SPEC, latest_version=20_000 - MAX_VERSION_JUMP - 1) == "policy_version.ahead"
     check_weights(w, SPEC, latest_version=20_000 - MAX_VERSION_JUMP)
+
+
+def test_weights_versions_jump_only_within_an_incarnation_and_incarnations_not_from_the_future():
+    now = 1.8e9
+    w = _weights()
+    w.incarnation, w.policy_version = new_incarnation(now_s=now - 60), 20_000
+    old = new_incarnation(now_s=now - 3600)
+    # the same incarnation: the lead check holds as before
+    assert _reason(check_weights, w, SPEC, 5, w.incarnation, now_s=now) == "policy_version.ahead"
+    # a newer incarnation (a learner restarted from another checkpoint): its versions count afresh
+    check_weights(w, SPEC, 5, old, now_s=now)
+    w.policy_version = 1
+    check_weights(w, SPEC, 5000, old, now_s=now)  # lower versions too
+    # an older incarnation passes the check (the slot does not adopt it: stale)
+    check_weights(w, SPEC, 5, new_incarnation(now_s=now), now_s=now)
+    # an incarnation that starts far in this clock's future would hide every real learner
+    w.incarnation = new_incarnation(now_s=now + MAX_INCARNATION_LEAD_S + 1)
+    assert _reason(check_weights, w, SPEC, now_s=now) == "incarnation.ahead"
+    assert _reason(check_weights, w, SPEC, 5, old, now_s=now) == "incarnation.ahead"
+    w.incarnation = 2**63 - 1
+    assert _reason(check_weights, w, SPEC, now_s=now) == "incarnation.ahead"
+    w.incarnation = new_incarnation(now_s=now + MAX_INCARNATION_LEAD_S - 1)  # clocks a few minutes apart: believed
+    check_weights(w, SPEC, now_s=now)
 
 
 def _batches(nb=2, b=8, value=0.0):
