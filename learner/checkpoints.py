@@ -167,8 +167,9 @@ def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict:
 class VersionLease:
     """Keeps a restarted learner's policy versions above every version its predecessor published.
 
-    Actors take only weights with a higher policy_version than they hold, and a learner killed between two
-    checkpoints had published versions past its checkpoint's. Before publishing any version above the lease, the
+    Actors follow a restarted learner whatever its versions (its incarnation is newer), but versions that never go
+    back within a run directory keep the replay server's version bound and the policy-lag figures meaningful, and a
+    learner killed between two checkpoints had published versions past its checkpoint's. Before publishing any version above the lease, the
     learner extends the lease by `block` versions on disk (atomic, fsynced): one small write per `block` publishes
     (the default 1000 is 20,000 updates). A resumed learner starts above max(checkpoint's version, lease): at most
     `block` versions are skipped, never one reused."""

@@ -120,7 +120,7 @@ EXPECT = {
     },
     "actor/0": {
         "weights.policy_version.range": 1, "weights.obs_std.range": 1, "weights.layers.mismatch": 1,
-        "weights.policy_version.ahead": 1, "weights.layers.range": 1, "weights.msgpack": 1,
+        "weights.policy_version.ahead": 1, "weights.incarnation.ahead": 1, "weights.layers.range": 1, "weights.msgpack": 1,
         "weights.clip_obs.range": 1, "control.msgpack": 1, "control.reason.type": 1,
         "replay_stats.insert_allowed.type": 2, "replay_stats.values.type": 1,
     },
@@ -134,8 +134,9 @@ def _publisher(session, key):
     return pub
 
 
-def _attack(sessions: dict, run_id: str, learner_version: int, actor_version: int) -> zenoh.LivelinessToken:
-    """Everything the outsider and the insiders send, once; returns the bogus actor liveliness token."""
+def _attack(sessions: dict, run_id: str, learner_version: int, actor_version: int, incarnation: int) -> zenoh.LivelinessToken:
+    """Everything the outsider and the insiders send, once; returns the bogus actor liveliness token. `incarnation`:
+    the run's learner's, so the buggy learner's weights are measured against the versions the actors hold."""
     out, actor, learner, replay = (sessions[k] for k in ("outsider", "actor", "learner", "replay"))
     # The outsider, no credentials: its link is refused, none of this arrives.
     out.put(key_control(run_id), Control("stop", "outsider").encode())
@@ -172,15 +173,17 @@ def _attack(sessions: dict, run_id: str, learner_version: int, actor_version: in
         assert len(replies) == 1 and replies[0].ok is None, "a bad request was served"
         assert replies[0].err.payload.to_string().startswith("bad request")
     wpub = _publisher(learner, key_weights(run_id))
+    inc = {"incarnation": incarnation}
     for payload in (
-        _weights(2**62),
-        _weights(actor_version + 1, obs_std=np.zeros(OBS, np.float32)),
-        _weights(actor_version + 1, obs_dim=OBS + 1),
-        _weights(actor_version + 10**6),  # would freeze the actors on it
+        _weights(2**62, **inc),
+        _weights(actor_version + 1, obs_std=np.zeros(OBS, np.float32), **inc),
+        _weights(actor_version + 1, obs_dim=OBS + 1, **inc),
+        _weights(actor_version + 10**6, **inc),  # would freeze the actors on it
+        _weights(actor_version + 1, incarnation=2**62),  # a learner "started" in 2039: would hide every real one
         _weights(actor_version + 1, layers=[(np.full((16, OBS + GOAL), 1e30, np.float32), np.zeros(16, np.float32)),
-                                            (np.zeros((ACT, 16), np.float32), np.zeros(ACT, np.float32))]),
+                                            (np.zeros((ACT, 16), np.float32), np.zeros(ACT, np.float32))], **inc),
         b"\xc1",
-        _weights(actor_version + 1, raw={"clip_obs": float("inf")}),
+        _weights(actor_version + 1, raw={"clip_obs": float("inf")}, **inc),
     ):
         wpub.put(payload)
     cpub = _publisher(learner, key_control(run_id))
@@ -243,7 +246,8 @@ def test_outside_peer_and_buggy_insiders_do_not_wreck_the_run(tmp_path):
             for role in ("actor", "learner", "replay"):
                 write_private(tmp_path / f"{role}.json5", to_json5(role_config(role, passwords[role], [hub])))
                 sessions[role] = stack.enter_context(open_session(ZenohConfig(zenoh_config=str(tmp_path / f"{role}.json5"))))
-            token = _attack(sessions, run_id, watch.get("learner/0")["policy_version"], watch.get("actor/0")["policy_version"])
+            token = _attack(sessions, run_id, watch.get("learner/0")["policy_version"], watch.get("actor/0")["policy_version"],
+                            watch.get("learner/0")["incarnation"])
 
             def all_counted() -> bool:
                 return all(watch.rejected(who) == want for who, want in EXPECT.items())
