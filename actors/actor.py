@@ -257,11 +257,14 @@ class ActorProcess:
 
     def _ask_weights(self, timeout: float) -> None:
         """One query to the learner's weights/latest; its reply goes through the weights slot like a broadcast."""
-        replies = self.session.get(key_weights_latest(self.run_id), timeout=timeout,
-                                   consolidation=zenoh.ConsolidationMode.NONE)  # each answer to the slot's ordering
-        for reply in replies:
-            if reply.ok is not None:
-                self.weights.on_sample(reply.ok)
+        try:
+            replies = self.session.get(key_weights_latest(self.run_id), timeout=timeout,
+                                       consolidation=zenoh.ConsolidationMode.NONE)  # each answer to the slot's ordering
+            for reply in replies:
+                if reply.ok is not None:
+                    self.weights.on_sample(reply.ok)
+        except zenoh.ZError:
+            pass  # the session is closing (a stop): no answer, as when no learner answers
 
     def fetch_weights(self) -> bool:
         """Before the first episode: the learner's current weights, so that episode already acts with them. Asks the
