@@ -3,13 +3,16 @@ complete episode to the replay server. No torch: the policy runs in numpy from t
 
 Call loop::
 
-    wait until the replay server is alive
     while not stopped:
-        wait while the replay server's rate limiter asks actors to hold back
+        no replay server alive (its liveliness token, and our episodes publisher matching its subscriber): hold what
+            is collected (`actors.held`, up to max_held_episodes), pause once that is full; none for start_timeout_s:
+            exit with an error
+        a replay server alive: first send what is held, oldest first; wait while its rate limiter asks actors to
+            hold back
         reset the M environments; step them T times in lockstep with explore(pi(o, g)) -- the newest weights are
         picked up between steps as they arrive (a reference swap, never a wait); the action stored is the one each
         env executes (`executed_action_fn`: clipped, held arms zeroed)
-        put the M episodes (one `Episodes` message) on the episodes key
+        put the M episodes (one `Episodes` message) on the episodes key, or hold them if the replay server is gone
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from actors.held import HeldEpisodes
 from common.envs import EnvSpec, env_spec, make_env
 from common.messages import (
     Control,
@@ -134,6 +138,11 @@ class ActorProcess:
         self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
         self._flow_open.set()
         self._replay_alive = threading.Event()
+        # Episodes collected while no replay server is alive wait here (actors/held.py) until one is back.
+        self.held = HeldEpisodes(self.cfg.max_held_episodes)
+        self.held_episodes_sent = 0  # episodes sent late, after being held
+        self._missing_since: float | None = None  # since when no replay server has been reachable (None: one is)
+        self._paused_said = False
         self.env_steps = 0
         self.episodes = 0
         self.flow_waits = 0
@@ -175,6 +184,7 @@ class ActorProcess:
             self._replay_alive.set()
         else:
             self._replay_alive.clear()
+            self._flow_open.set()  # a gone server's hold-back is void; the next one says its own at once
 
     # ------------------------------------------------------------------ acting
     def _refresh_policy(self) -> None:
@@ -221,50 +231,104 @@ class ActorProcess:
         success = np.array([float(info.get("is_success", 0.0)) for info in infos], np.float32)
         return Episodes(self.cfg.actor_id, version, obs, ag, g, acts, success, np.array(ret, np.float32))
 
-    def wait_until_replay_alive(self, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while not self.stop.is_set() and time.monotonic() < deadline:
-            if self._replay_alive.wait(0.1):
-                return True
-        return self._replay_alive.is_set()
+    # ------------------------------------------------------------------ the loop
+    def replay_reachable(self) -> bool:
+        """A replay server is alive (its liveliness token) and our episodes publisher matches its subscriber: an
+        episode put now reaches it."""
+        return self._replay_alive.is_set() and self._pub.matching_status.matching
 
     def run(self) -> None:
-        if not self.wait_until_replay_alive(self.run_cfg.start_timeout_s):
-            if self.stop.is_set():
-                return
-            raise TimeoutError(f"actor {self.ident}: no replay server alive for run {self.run_id!r}")
+        """Collect and send rounds until stopped. While no replay server is reachable the rounds are held (up to
+        max_held_episodes; then the actor pauses) and sent, oldest first, once one is back; after start_timeout_s
+        without one, TimeoutError."""
         first = True
         while not self.stop.is_set():
-            if not self._replay_alive.is_set():
-                # The replay server is gone (being restarted): an episode put now would be lost; wait, bounded.
-                if not self.wait_until_replay_alive(self.run_cfg.start_timeout_s):
-                    if self.stop.is_set():
-                        break
-                    raise TimeoutError(f"actor {self.ident}: replay server for run {self.run_id!r} gone for "
-                                       f"{self.run_cfg.start_timeout_s:g} s (start_timeout_s)")
-            if not self._flow_open.is_set():
-                self.flow_waits += 1
-                # Flow control: the replay server's stats message that re-opens inserts releases us.
-                while not self._flow_open.wait(0.1) and not self.stop.is_set():
-                    pass
-            if self.stop.is_set():
+            if not self._ready_for_round():
                 break
             seed = first_reset_seed(self.run_cfg.seed, self.cfg.actor_id, self.cfg.incarnation) if first else None
             first = False
             self.step_round(seed)
 
-    def step_round(self, seed: int | None = None) -> int:
-        """One round: collect M episodes, put them on the episodes key, count them, publish stats when due. Returns
-        the env steps done."""
-        eps = self.collect(seed)
+    def _ready_for_round(self) -> bool:
+        """Wait until the next round may start: a replay server reachable (what is held sent first) and its rate
+        limiter open, or none but room in the hold. False when stopped; TimeoutError after start_timeout_s
+        without a replay server."""
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if self.replay_reachable():
+                self._replay_back(now)
+                if self._flow_open.is_set():
+                    return True
+                self.flow_waits += 1
+                # Flow control: the replay server's stats message that re-opens inserts releases us (or its loss).
+                while not self._flow_open.wait(0.1) and not self.stop.is_set() and self.replay_reachable():
+                    self._stats_if_due()
+                continue
+            self._replay_missing(now)
+            if not self.held.full:
+                return True  # collect, and hold the round
+            if not self._paused_said:
+                self._paused_said = True
+                self._say(f"holding {len(self.held)} episodes (--max-held-episodes): paused until a replay server "
+                          "is back")
+            self._stats_if_due()
+            self._replay_alive.wait(0.1)
+        return False
+
+    def _replay_missing(self, now: float) -> None:
+        timeout = self.run_cfg.start_timeout_s
+        if self._missing_since is None:
+            self._missing_since = now
+            self._say(f"no replay server alive for run {self.run_id!r}: holding what is collected (up to "
+                      f"{self.held.capacity} episodes, then pausing; giving up after {timeout:g} s, --start-timeout-s)")
+        if now - self._missing_since >= timeout:
+            raise TimeoutError(
+                f"actor {self.ident}: no replay server alive for run {self.run_id!r} for {timeout:g} s "
+                f"(start_timeout_s); {len(self.held)} held episodes not sent"
+            )
+
+    def _replay_back(self, now: float) -> None:
+        if self._missing_since is not None:
+            sending = f": sending {len(self.held)} held episodes" if len(self.held) else ""
+            self._say(f"a replay server is alive after {now - self._missing_since:.1f} s{sending}")
+            self._missing_since, self._paused_said = None, False
+        self._send_held()
+
+    def _send_held(self) -> None:
+        """What is held, oldest first, while the replay server stays reachable."""
+        while self.held.oldest() is not None and self.replay_reachable() and not self.stop.is_set():
+            eps = self.held.pop_oldest()
+            self._send(eps)
+            self.held_episodes_sent += eps.n
+
+    def _send(self, eps: Episodes) -> None:
         self._pub.put(eps.encode())
         self.env_steps += eps.n * eps.horizon
         self.episodes += eps.n
         self._success.extend(eps.success.tolist())
+
+    def step_round(self, seed: int | None = None) -> int:
+        """One round: collect M episodes; put them on the episodes key (after what is held) when a replay server is
+        reachable, else hold them; publish stats when due. Returns the env steps done (sent or held)."""
+        eps = self.collect(seed)
+        if self.replay_reachable():
+            self._send_held()
+            self._send(eps)
+        else:
+            self.held.add(eps)  # the oldest beyond max_held_episodes are dropped (and counted)
+        self._stats_if_due()
+        return eps.n * eps.horizon
+
+    def _stats_if_due(self) -> None:
         if time.monotonic() >= self._next_stats:
             self.publish_stats()
             self._next_stats = time.monotonic() + self.cfg.stats_every_s
-        return eps.n * eps.horizon
+
+    def _say(self, line: str) -> None:
+        try:
+            print(f"[actor {self.ident}] {line}", flush=True)
+        except (OSError, ValueError):
+            pass  # stdout went away with the launcher
 
     def publish_stats(self) -> None:
         elapsed = max(1e-9, time.monotonic() - self._started)
@@ -280,6 +344,10 @@ class ActorProcess:
             "weights_via_shm": self.weights.via_shm,
             "flow_waits": self.flow_waits,
             "insert_allowed": self._flow_open.is_set(),
+            "waiting_for_replay": self._missing_since is not None,
+            "episodes_held": len(self.held),
+            "episodes_dropped": self.held.dropped,
+            "held_episodes_sent": self.held_episodes_sent,
         }
         self._stats_pub.put(Stats("actor", self.ident, values).encode())
 

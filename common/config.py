@@ -41,7 +41,11 @@ class RunConfig:
     actors: int = _f(1, "Number of actor processes (`coop train`; on 2 cores one actor is fastest).")
     two_process: bool = _f(False, "Local two-process test mode: replay server + learner in one process, one actor.")
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")
-    start_timeout_s: float = _f(120.0, "Seconds to wait for components to come up before giving up.")
+    start_timeout_s: float = _f(
+        120.0,
+        "Seconds an actor waits for a replay server (at start, or after losing it) before it exits with an error "
+        "(the learner's bound is --replay-wait-s).",
+    )
     open_run: bool = _f(
         False,
         "`coop train`: no per-run credentials and no access control (anyone who can reach the run's loopback endpoint "
@@ -170,6 +174,12 @@ class ActorConfig:
     noise_eps: float = _f(0.2, "Gaussian exploration noise, as a fraction of the action bound.")
     random_eps: float = _f(0.3, "Probability of a uniformly random action instead of the policy's.")
     stats_every_s: float = _f(1.0, "Seconds between actor stats messages.")
+    max_held_episodes: int = _f(
+        256,
+        "Episodes an actor holds while no replay server is alive (sent, oldest first, when one is back). It keeps "
+        "stepping until it holds this many, then pauses; a round that does not fit drops the oldest held episodes "
+        "(counted: episodes_dropped). 0: hold none (episodes finished without a replay server are dropped).",
+    )
     grasp_start_prob: float = _f(
         0.0,
         "robosuite:Lift / robosuite:TwoArmLift: probability that a training episode starts grasped (Lift: the cube "
@@ -179,6 +189,8 @@ class ActorConfig:
 
     def validate(self) -> None:
         _positive(self, "envs_per_actor")
+        if self.max_held_episodes < 0:
+            raise ConfigError(f"max_held_episodes: must be >= 0, got {self.max_held_episodes}")
         if self.incarnation < 0:
             raise ConfigError(f"incarnation: must be >= 0, got {self.incarnation}")
         if not 0.0 <= self.grasp_start_prob <= 1.0:

@@ -14,7 +14,9 @@ one run's environment and configuration (dimensions, horizon, action bounds, mag
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import io
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,6 +24,8 @@ from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
+
+from common.policy_lag import LagSummary
 
 SCHEMA_VERSION = 1
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
@@ -311,14 +315,33 @@ class ReplayStatus:
     train_success: float = float("nan")
     rejected: int = 0
     insert_allowed: bool = True
+    # The policy lags of the episodes inserted since the previous batch reply (`common.policy_lag`): a window that
+    # each reply carries once (a reply's batches share it; the learner folds it once); all 0 outside replies.
+    lag_count: int = 0
+    lag_sum: int = 0
+    lag_min: int = 0
+    lag_max: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
+    def lag(self) -> LagSummary:
+        """The reply's policy-lag window."""
+        if self.lag_count <= 0:
+            return LagSummary()
+        return LagSummary(self.lag_count, self.lag_sum, self.lag_min, self.lag_max)
+
+    def with_lag(self, window: LagSummary) -> ReplayStatus:
+        """A copy carrying `window` (empty: all lag fields 0)."""
+        return dataclasses.replace(
+            self, lag_count=window.count, lag_sum=window.total, lag_min=window.min or 0, lag_max=window.max or 0
+        )
+
     @classmethod
     def from_dict(cls, d: Any) -> ReplayStatus:
-        """Fields present are type-checked (counters: ints >= 0; train_success: a number; insert_allowed: a real bool);
-        fields absent keep their defaults; unknown keys are ignored (newer senders may add some)."""
+        """Fields present are type-checked (counters: ints >= 0; train_success: a number; insert_allowed: a real bool;
+        a lag window's sum within count x [min, max]); fields absent keep their defaults; unknown keys are ignored
+        (newer senders may add some)."""
         if not isinstance(d, dict):
             raise MessageError("status: not a map", reason="status.malformed")
         out: dict[str, Any] = {}
@@ -336,7 +359,13 @@ class ReplayStatus:
             elif type(v) is not int or v < 0:
                 raise MessageError(f"status.{k}: {v!r} is not a count", reason="status.type")
             out[k] = v
-        return cls(**out)
+        status = cls(**out)
+        n, lo, hi = status.lag_count, status.lag_min, status.lag_max
+        if n and not (lo <= hi and lo * n <= status.lag_sum <= hi * n):
+            raise MessageError(
+                f"status.lag_sum: {status.lag_sum} over {n} episodes does not fit min {lo} / max {hi}", reason="status.range"
+            )
+        return status
 
 
 @dataclass
@@ -403,6 +432,38 @@ class Weights:
                 "clip_range": float(self.clip_range),
             },
         )
+
+    @staticmethod
+    @_only_message_errors("weights")
+    def peek_version(payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> int:
+        """The policy_version of a weights message, read from its header without decoding the layers (what a
+        receiver that only follows the learner's version needs: the replay server). Checks the size limit, the
+        schema version, the type and the version's range, as `decode` does; the layers are neither read nor
+        checked."""
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise MessageError(f"payload of type {type(payload).__name__}, not bytes", reason="malformed")
+        if len(payload) > max_bytes:
+            raise MessageError(f"message of {len(payload)} bytes exceeds the limit of {max_bytes}", reason="too_large")
+        try:
+            unpacker = msgpack.Unpacker(io.BytesIO(payload), raw=False, strict_map_key=True, read_size=256)
+            entries = unpacker.read_map_header()
+            head: dict[str, Any] = {}
+            for _ in range(min(entries, 64)):  # encode() puts v, type and policy_version first
+                key = unpacker.unpack()
+                if key in ("v", "type", "policy_version"):
+                    head[key] = unpacker.unpack()
+                    if len(head) == 3:
+                        break
+                else:
+                    unpacker.skip()
+        except Exception as e:  # noqa: BLE001 - msgpack raises several unrelated types on garbage
+            raise MessageError(f"not msgpack: {type(e).__name__}: {e}", reason="msgpack") from None
+        v = head.get("v")
+        if type(v) is not int or v != SCHEMA_VERSION:
+            raise MessageError(f"schema version {v!r}, this build speaks {SCHEMA_VERSION}", reason="schema_version")
+        if head.get("type") != "weights":
+            raise MessageError(f"message type {head.get('type')!r} where 'weights' was expected", reason="message_type")
+        return _int_in(head, "policy_version", 1, MAX_POLICY_VERSION)
 
     @classmethod
     @_only_message_errors("weights")

@@ -19,7 +19,7 @@ Roles and what each may do (everything else is denied):
 | ------- | -------------------------------------- | ------------------------------------------------------- |
 | actor   | episodes, its stats, its liveliness    | weights, control, replay stats, replay liveliness        |
 | learner | weights, control, its stats, liveliness| sample (the only role that may query it), actors' liveliness |
-| replay  | its stats, its liveliness; sample replies | episodes, control, learner stats                      |
+| replay  | its stats, its liveliness; sample replies | episodes, control, learner stats, weights (version) |
 | status  | nothing                                | every stats and liveliness key of the run               |
 """
 
@@ -56,13 +56,13 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("egress", ["declare_queryable"], ["sample"]),
     ],
     "replay": [
-        ("ingress", ["declare_subscriber"], ["episodes", "control", "stats/learner/0"]),
+        ("ingress", ["declare_subscriber"], ["episodes", "control", "stats/learner/0", "weights"]),
         ("ingress", ["declare_queryable"], ["sample"]),
         ("ingress", ["reply"], ["sample"]),
         ("ingress", ["put"], ["stats/replay/0"]),
         ("ingress", ["liveliness_token"], ["alive/replay/0"]),
         ("ingress", _LIVE, ["alive/replay/0"]),
-        ("egress", ["put"], ["episodes", "control", "stats/learner/0"]),
+        ("egress", ["put"], ["episodes", "control", "stats/learner/0", "weights"]),
         ("egress", ["query"], ["sample"]),
         ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
         ("egress", ["declare_subscriber"], ["stats/replay/0", "stats/**"]),

@@ -33,6 +33,29 @@ def _alive(v: Any) -> str:
     return "?" if v is None else "yes" if v else "gone"
 
 
+def _waiting(what: Any, seconds: Any) -> str:
+    """The learner's `waiting_for` ('replay' for so many seconds), '-' when it waits for nothing."""
+    if not what:
+        return "-"
+    sec = finite_or_none(seconds)
+    return f"{what} {sec:.0f} s" if sec is not None else str(what)
+
+
+
+
+def _holding(actors: list[dict[str, Any]]) -> str:
+    """', N episodes held, M dropped': what the actors keep (or lost) while no replay server is alive."""
+    held = sum(int(finite_or_none(a.get("episodes_held")) or 0) for a in actors)
+    dropped = sum(int(finite_or_none(a.get("episodes_dropped")) or 0) for a in actors)
+    return (f", {held:,} episodes held" if held else "") + (f", {dropped:,} dropped" if dropped else "")
+
+
+def _flow(a: dict[str, Any]) -> str:
+    if a.get("waiting_for_replay"):
+        return "none"  # no replay server alive: the actor holds its episodes (paused once the hold is full)
+    return "-" if a.get("insert_allowed") is None else "open" if a["insert_allowed"] else "held"
+
+
 def render(snap: dict[str, Any], ascii_only: bool = False):
     """The snapshot as rich renderables: a heading, learner and replay side by side, then one row per actor.
     Sized for an 80-column terminal."""
@@ -72,6 +95,7 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             ("critic loss", _f(lv.get("critic_loss"), ".3g")),
             ("actor loss", _f(lv.get("actor_loss"), ".3g")),
             ("device", _f(lv.get("device"))),
+            ("waiting for", _waiting(lv.get("waiting_for"), lv.get("waiting_s"))),
             ("batches via shm", _of(lv.get("batch_replies_via_shm"), lv.get("batch_replies"))),
             ("stats age s", _f(lv.get("age_s"), ".1f")),
         ]
@@ -88,6 +112,7 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             ("samples/insert", _f(rv.get("samples_per_insert"), ".1f")),
             ("insert allowed", _f(rv.get("insert_allowed"))),
             ("rejected", _f(rv.get("rejected"))),
+            ("policy lag", f"{_f(rv.get('policy_lag_mean'), '.1f')} / {_f(rv.get('policy_lag_max'))}"),
             ("train success", _f(rv.get("train_success"), ".2f")),
             ("episodes via shm", _of(rv.get("episodes_via_shm"), rv.get("episode_messages"))),
         ]
@@ -98,7 +123,7 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
     side.add_row(pairs("learner", learner_rows), pairs("replay", replay_rows))
 
     t_a = Table(
-        title=f"actors ({snap['actors_alive']} alive)",
+        title=f"actors ({snap['actors_alive']} alive{_holding(snap['actors'])})",
         title_justify="left",
         box=bx,
         padding=(0, 1),
@@ -109,8 +134,7 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
         t_a.add_column(col, justify="right", no_wrap=True)
     for a in snap["actors"]:
         sps = a.get("recent_env_steps_per_s", a.get("env_steps_per_s"))
-        flow = "-" if a.get("insert_allowed") is None else "open" if a["insert_allowed"] else "held"
-        t_a.add_row(
+        cells = [
             a["ident"],
             _alive(a["alive"]),
             _f(a.get("env_steps")),
@@ -119,9 +143,10 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
             _f(a.get("policy_version")),
             _f(a.get("policy_lag")),
             _f(a.get("success"), ".2f"),
-            flow,
+            _flow(a),
             _f(a.get("age_s"), ".1f"),
-        )
+        ]
+        t_a.add_row(*cells)
     parts = [Text(head, style="bold"), side, t_a]
     if snap.get("rejections"):
         t_r = Table(title="rejected messages", title_justify="left", box=bx, padding=(0, 1), pad_edge=False)

@@ -15,6 +15,7 @@ import zenoh
 
 from common.envs import EnvSpec
 from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
+from common.policy_lag import LagSummary
 from common.rejections import Rejections
 from common.transport import via_shared_memory
 from common.validation import check_batches
@@ -29,8 +30,11 @@ class BatchSource(Protocol):
 
 
 def _split(batches: Batches) -> list[tuple[Batch, ReplayStatus]]:
+    """A reply's batches, one by one, each with the reply's status; the reply's policy-lag window goes with the first
+    only, so that a learner folding every status it trains on counts each window once."""
     n = batches.rewards.shape[0]
-    return [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status) for i in range(n)]
+    rest = batches.status.with_lag(LagSummary()) if n > 1 else batches.status
+    return [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status if i == 0 else rest) for i in range(n)]
 
 
 class Sampler(Protocol):

@@ -11,7 +11,8 @@ Call loop::
         every publish_every updates: publish Weights (actor + normaliser statistics, policy_version += 1)
         every eval_every env steps: evaluate a snapshot of the policy in a background thread
         every checkpoint_every updates or checkpoint_every_s seconds: checkpoint (atomic; learner/checkpoints.py)
-        no replay server alive for replay_wait_s: checkpoint, exit with an error
+        no replay server alive: say so (at once, every 10 s, and when one is back; `waiting_for` in the stats);
+            none for replay_wait_s: checkpoint, exit with an error
     final evaluation, final metrics row, checkpoint, Control('stop') to every component
 """
 
@@ -42,6 +43,7 @@ from common.messages import (
 )
 from common.normalizer import Normalizer, normalize
 from common.policy import NumpyPolicy
+from common.policy_lag import LagSummary
 from common.rejections import Rejections, guarded
 from common.runfiles import read_restarts
 from common.threads import keep_freed_heap
@@ -207,6 +209,12 @@ class ReplayWatch:
         with self._lock:
             return 0.0 if self.alive else now - self.lost_since
 
+    @property
+    def was_lost(self) -> bool:
+        """Whether a replay server was alive once and then went away (else none has been seen yet)."""
+        with self._lock:
+            return self._was_lost
+
     def close(self) -> None:
         self._sub.undeclare()
 
@@ -267,6 +275,8 @@ class Learner:
         self._losses: list[tuple[float, float, float]] = []
         self._synergy_rows: list[tuple[float, float, int, float, float]] = []  # (sum r, sum r^2, n, bonus, f_joint loss)
         self._recent_losses = (float("nan"), float("nan"))
+        self._lag = LagSummary()  # policy lags the replay server reported since the previous metrics row
+        self._waiting_since: float | None = None  # when the learner began waiting for a replay server (None: not)
         self._rates_from = (time.monotonic(), 0, 0)  # (time, env_steps, updates) at the previous metrics row
         self.last_eval_success = float("nan")
         self.checkpoints = CheckpointStore(self.run_dir / "checkpoints", self.cfg.keep_checkpoints)
@@ -383,23 +393,43 @@ class Learner:
         )
         self._recount = False
         self.status = status
+        self._lag.merge(status.lag())
 
     def _check_replay(self, now: float, notice: list[float]) -> None:
-        """A visible message every 10 s while no replay server is alive; ReplayTimeout after replay_wait_s."""
+        """A visible line when the learner starts waiting for a replay server, every 10 s while it waits and when one
+        is back; ReplayTimeout after replay_wait_s without one."""
         if self.replay is None:
             return
         missing = self.replay.missing_for(now)
         if missing <= 0:
+            if self._waiting_since is not None:
+                self._say(f"[learner] a replay server is alive again after {now - self._waiting_since:.1f} s of "
+                          "waiting: training goes on")
+                self._waiting_since = None
             notice[0] = 10.0
             return
         wait_s = self.cfg.replay_wait_s
+        limit = f"{wait_s:g} s" if wait_s > 0 else "for ever"
+        if self._waiting_since is None:
+            self._waiting_since = now - missing
+            why = "the replay server is gone" if self.replay.was_lost else "no replay server alive yet"
+            self._say(f"[learner] waiting for a replay server of run {self.run_id!r}: {why} (waiting up to {limit}, "
+                      "--replay-wait-s)")
         if wait_s > 0 and missing >= wait_s:
-            raise ReplayTimeout(f"replay_wait_s: no replay server alive for run {self.run_id!r} for {wait_s:g} s")
+            raise ReplayTimeout(f"replay_wait_s: no replay server alive for run {self.run_id!r} for {wait_s:g} s "
+                                "(start `coop replay` with the same --run-id where this learner reaches it, or raise "
+                                "--replay-wait-s)")
         if missing >= notice[0]:
-            limit = f"{wait_s:g} s" if wait_s > 0 else "for ever"
             self._say(f"[learner] waiting for a replay server: none alive for {missing:.0f} s (waiting up to {limit}, "
                       "--replay-wait-s)")
             notice[0] += 10.0
+
+    def waiting_for(self, now: float | None = None) -> tuple[str, float]:
+        """What the learner waits for ('replay', or '' when nothing) and for how many seconds."""
+        if self.replay is None:
+            return "", 0.0
+        missing = self.replay.missing_for(time.monotonic() if now is None else now)
+        return ("replay", missing) if missing > 0 else ("", 0.0)
 
     @staticmethod
     def _say(line: str) -> None:
@@ -515,6 +545,7 @@ class Learner:
             "final": int(final),
             **self._synergy_columns(),
             "restarts": self._read_restarts(),
+            **self._lag.take().columns(),
         }
         if res is not None:
             self.last_eval_success = res.success_rate
@@ -570,6 +601,8 @@ class Learner:
             "precision": self.precision,
             "restarts": self.restarts,
         }
+        waiting, waited = self.waiting_for()
+        values["waiting_for"], values["waiting_s"] = waiting, round(waited, 1)
         if hasattr(self.source, "replies_via_shm"):  # a ZenohBatchSource: how the batches travel
             values["batch_replies"] = self.source.replies
             values["batch_replies_via_shm"] = self.source.replies_via_shm

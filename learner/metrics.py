@@ -35,6 +35,11 @@ METRICS_COLUMNS = [
     "synergy_scale",
     "f_joint_loss",
     "restarts",  # component restarts by `coop train` so far (RUN_DIR/supervisor.json)
+    # learner version at insert minus the episode's version, over the episodes the replay server reported in the
+    # row's interval (common/policy_lag.py); empty when none was
+    "policy_lag_min",
+    "policy_lag_mean",
+    "policy_lag_max",
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag
@@ -59,6 +64,9 @@ TB_TAGS = {
     "synergy_scale": "synergy/scale",
     "f_joint_loss": "losses/f_joint",
     "restarts": "charts/restarts",
+    "policy_lag_min": "replay/policy_lag_min",
+    "policy_lag_mean": "replay/policy_lag_mean",
+    "policy_lag_max": "replay/policy_lag_max",
 }
 
 

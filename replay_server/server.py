@@ -3,6 +3,8 @@
 Call loop: actors put `Episodes` on `key_episodes`; the learner sends `BatchRequest` queries to `key_sample` and gets
 `Batches` replies (or a 'wait' error when the rate limiter holds sampling back); every `stats_every_s`, and at once
 whenever insert permission flips, the server puts its `Stats` (with `insert_allowed`) on `key_stats(run, 'replay')`.
+It follows the learner's policy version (the header of each `Weights` broadcast, and the learner's stats): the
+reference of each episode's policy lag (`common.policy_lag`) and the bound on the versions episodes may claim.
 """
 
 from __future__ import annotations
@@ -18,11 +20,13 @@ from common.messages import (
     Control,
     MessageError,
     Stats,
+    Weights,
     key_alive,
     key_control,
     key_episodes,
     key_sample,
     key_stats,
+    key_weights,
 )
 from common.rejections import guarded
 from common.transport import via_shared_memory
@@ -57,6 +61,8 @@ class ReplayServer:
         self._learner = session.declare_subscriber(
             key_stats(run_id, "learner"), guarded(self._on_learner_stats, self.rejections, "learner_stats")
         )
+        # ... and each weights broadcast tells it at once (only the header is read: the layers are the actors').
+        self._weights = session.declare_subscriber(key_weights(run_id), guarded(self._on_weights, self.rejections, "weights"))
         self._token = session.liveliness().declare_token(key_alive(run_id, "replay"))
         self._worker = threading.Thread(target=self._serve_queries, name="replay-sample", daemon=True)
         self._worker.start()
@@ -78,6 +84,10 @@ class ReplayServer:
     def _on_learner_stats(self, sample: zenoh.Sample) -> None:
         values = Stats.decode(sample.payload.to_bytes()).values
         self.service.note_learner_version(reported_version(values, self.service.learner_version))
+
+    def _on_weights(self, sample: zenoh.Sample) -> None:
+        version = Weights.peek_version(sample.payload.to_bytes())
+        self.service.note_learner_version(reported_version({"policy_version": version}, self.service.learner_version))
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
@@ -138,7 +148,8 @@ class ReplayServer:
         self.stop_event.set()
         self.service.close()
         self._worker.join(timeout=2.0)
-        for entity in (self._sub, self._queryable, self._control, self._learner, self._token, self._stats_pub):
+        for entity in (self._sub, self._queryable, self._control, self._learner, self._weights, self._token,
+                       self._stats_pub):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001 - already gone when the session closed first

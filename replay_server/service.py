@@ -16,6 +16,7 @@ import numpy as np
 from common.config import ReplayConfig
 from common.envs import EnvSpec
 from common.messages import Batches, Episodes, MessageError, ReplayStatus
+from common.policy_lag import LagSummary, episode_lag
 from common.rejections import Rejections
 from common.validation import check_episodes
 from replay_server.buffer import EpisodeBuffer
@@ -50,6 +51,11 @@ class ReplayService:
         self.samples = 0  # sampled transitions
         self.rejections = Rejections("replay")  # every message the replay server turned away, by reason
         self.learner_version: int | None = None  # the newest policy_version the learner reported (None: not heard yet)
+        # Policy lag at insert (common/policy_lag.py): the window the next batch reply carries, the last 100 episodes'
+        # lags (stats), and the episodes that had none (random policy, or no learner version heard yet).
+        self._lag_window = LagSummary()
+        self._recent_lags: deque = deque(maxlen=100)
+        self.episodes_without_lag = 0
         self._success = deque(maxlen=100)
         self._returns = deque(maxlen=100)
         self._on_flow_change = on_flow_change
@@ -66,12 +72,22 @@ class ReplayService:
             self.inserted += eps.n * self.buffer.horizon
             self._success.extend(float(s) for s in eps.success)
             self._returns.extend(float(r) for r in eps.ep_return)
+            self._note_lag_locked(eps)
             self._cond.notify_all()
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
 
+    def _note_lag_locked(self, eps: Episodes) -> None:
+        lag = episode_lag(self.learner_version, eps.policy_version)
+        if lag is None:
+            self.episodes_without_lag += eps.n
+        else:
+            self._lag_window.add(lag, eps.n)
+            self._recent_lags.extend([lag] * eps.n)
+
     def note_learner_version(self, version: int) -> None:
-        """The learner reported `version` (its stats): episodes may not claim a policy much newer than that."""
+        """The learner is at `version` (its weights broadcast or its stats): the reference of the policy lag, and
+        episodes may not claim a policy much newer than that."""
         with self._lock:
             self.learner_version = version if self.learner_version is None else max(self.learner_version, version)
 
@@ -126,7 +142,7 @@ class ReplayService:
                 return None
             parts = [self.buffer.sample(batch_size, self.cfg.replay_k, self.reward_fn, self._rng) for _ in range(n_batches)]
             self.samples += n
-            status = self._status_locked()
+            status = self._status_locked().with_lag(self._lag_window.take())  # each reply hands out the window once
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
         return Batches(
@@ -260,17 +276,27 @@ class ReplayService:
         for fn in self.stats_extras:
             extras.update(fn())
         return {
-            **s.to_dict(),
+            **{k: v for k, v in s.to_dict().items() if not k.startswith("lag_")},  # windows travel with batches only
             "bytes": self.buffer.nbytes,
             "capacity": self.buffer.max_episodes * self.buffer.horizon,
             "insert_rate": (s.env_steps - self._rate_base[0]) / elapsed,
             "sample_rate": (s.samples - self._rate_base[1]) / elapsed,
             "last_reject_reason": self.last_reject_reason[:500],
             "learner_version": self.learner_version,
+            **self._recent_lag_values(),
             **self.rejections.stats_values(),
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),
             **extras,
         }
+
+    def _recent_lag_values(self) -> dict:
+        """The policy lag of the last 100 episodes inserted (None each while there is none), for `coop status`."""
+        with self._lock:
+            recent = LagSummary()
+            for lag in self._recent_lags:
+                recent.add(lag)
+            without = self.episodes_without_lag
+        return {**recent.columns(), "episodes_without_lag": without}
 
     def close(self) -> None:
         with self._cond:

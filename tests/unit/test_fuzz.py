@@ -75,6 +75,7 @@ def _valid_payloads() -> dict[str, bytes]:
         "batches": b.encode(),
         "batch_request": BatchRequest(8, 2).encode(),
         "weights": _weights().encode(),
+        "weights_version": _weights().encode(),
         "stats": Stats("replay", "0", {"insert_allowed": True, "size": 3}).encode(),
         "control": Control("stop", "done").encode(),
     }
@@ -86,6 +87,7 @@ DECODERS = {
     "batches": Batches.decode,
     "batch_request": BatchRequest.decode,
     "weights": Weights.decode,
+    "weights_version": Weights.peek_version,  # the replay server reads only the header
     "stats": Stats.decode,
     "control": Control.decode,
 }
@@ -163,6 +165,10 @@ def test_fuzz_weights_decoder():
     _run_decoder("weights")
 
 
+def test_fuzz_weights_version_peek():
+    _run_decoder("weights_version")
+
+
 def test_fuzz_stats_decoder():
     _run_decoder("stats")
 
@@ -182,7 +188,10 @@ def test_fuzz_replay_status_from_dict():
         try:
             s = ReplayStatus.from_dict(d)
             assert type(s.insert_allowed) is bool and all(type(getattr(s, k)) is int and getattr(s, k) >= 0
-                                                          for k in ("env_steps", "episodes", "size", "samples", "rejected"))
+                                                          for k in ("env_steps", "episodes", "size", "samples", "rejected",
+                                                                    "lag_count", "lag_sum", "lag_min", "lag_max"))
+            lag = s.lag()
+            assert lag.count == 0 or lag.min * lag.count <= lag.total <= lag.max * lag.count
             tally["accepted"] += 1
         except MessageError:
             tally["rejected"] += 1

@@ -36,6 +36,10 @@ def test_access_control_allows_each_role_its_grants_only():
     assert allowed("learner", "ingress", "query") == {"coop/r1/sample"}
     assert allowed("actor", "ingress", "query") == set() and allowed("status", "ingress", "put") == set()
     assert allowed("replay", "ingress", "reply") == {"coop/r1/sample"}
+    # the replay server follows the learner's version in its weights broadcasts, and may not publish any
+    assert "coop/r1/weights" in allowed("replay", "ingress", "declare_subscriber")
+    assert "coop/r1/weights" in allowed("replay", "egress", "put")
+    assert allowed("replay", "ingress", "put") == {"coop/r1/stats/replay/0"}
     assert {s["id"] for s in acl["subjects"]} == {f"{r}-by-{k}" for r in ROLES for k in ("username", "cert")}
 
 
