@@ -272,7 +272,7 @@ class ActorProcess:
                 self._say(f"holding {len(self.held)} episodes (--max-held-episodes): paused until a replay server "
                           "is back")
             self._stats_if_due()
-            self._replay_alive.wait(0.1)
+            self.stop.wait(0.05)  # not the token's event: set while the publisher does not match yet, it would spin
         return False
 
     def _replay_missing(self, now: float) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import deque
+from collections.abc import Iterator
 
 from common.messages import Episodes
 
@@ -64,6 +65,10 @@ class HeldEpisodes:
         self.episodes -= dropped
         self.dropped += dropped
         return dropped
+
+    def __iter__(self) -> Iterator[Episodes]:
+        """The held messages, oldest first (left in place)."""
+        return iter(list(self._queue))
 
     def oldest(self) -> Episodes | None:
         return self._queue[0] if self._queue else None

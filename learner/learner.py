@@ -409,18 +409,18 @@ class Learner:
             notice[0] = 10.0
             return
         wait_s = self.cfg.replay_wait_s
-        limit = f"{wait_s:g} s" if wait_s > 0 else "for ever"
+        limit = f"up to {wait_s:g} s" if wait_s > 0 else "for ever"
         if self._waiting_since is None:
             self._waiting_since = now - missing
             why = "the replay server is gone" if self.replay.was_lost else "no replay server alive yet"
-            self._say(f"[learner] waiting for a replay server of run {self.run_id!r}: {why} (waiting up to {limit}, "
+            self._say(f"[learner] waiting for a replay server of run {self.run_id!r}: {why} (waiting {limit}, "
                       "--replay-wait-s)")
         if wait_s > 0 and missing >= wait_s:
             raise ReplayTimeout(f"replay_wait_s: no replay server alive for run {self.run_id!r} for {wait_s:g} s "
                                 "(start `coop replay` with the same --run-id where this learner reaches it, or raise "
                                 "--replay-wait-s)")
         if missing >= notice[0]:
-            self._say(f"[learner] waiting for a replay server: none alive for {missing:.0f} s (waiting up to {limit}, "
+            self._say(f"[learner] waiting for a replay server: none alive for {missing:.0f} s (waiting {limit}, "
                       "--replay-wait-s)")
             notice[0] += 10.0
 

@@ -176,6 +176,11 @@ def test_kill9_replay_server_is_restored_from_its_snapshot(tmp_path):
         wait_until(lambda: _updates(t) > updates_at_kill + 20, timeout=120, what="the learner to update again")
         print(f"learner updating again {time.monotonic() - killed_at:.1f} s after kill -9 of the replay server")
         assert "restart 1: replay started again" in t.out()
+        # While it was gone the learner said it waited, the actor held its rounds, and both said when it was back
+        wait_until(lambda: "[learner] a replay server is alive again after" in t.log("learner"), timeout=30,
+                   what="the learner's line that the replay server is back")
+        assert "[learner] waiting for a replay server" in t.log("learner") and "the replay server is gone" in t.log("learner")
+        assert "[actor 0] no replay server alive" in t.log("actor0") and "[actor 0] a replay server is alive after" in t.log("actor0")
         assert t.wait(timeout=300) == 0, t.out()[-3000:]
         last = final_row(t.run_dir)
         assert last["restarts"] == 1 and last["env_steps"] >= 5000
@@ -268,7 +273,11 @@ def test_learner_without_a_replay_server_gives_up_after_replay_wait_s(tmp_path):
     out = coop("learner", "--run-id", "alone", "--env", "FetchReach-v4", "--run-dir", str(run_dir), "--connect",
                f"tcp/127.0.0.1:{free_tcp_port()}", "--replay-wait-s", "3", timeout=120, check=False)
     assert out.returncode == 1, out.stdout + out.stderr
-    assert "replay_wait_s" in out.stderr and "checkpointing and exiting" in out.stdout
+    # it said at once that it waits, for how long, and why it gave up
+    assert "[learner] waiting for a replay server of run 'alone': no replay server alive yet (waiting up to 3 s, " \
+           "--replay-wait-s)" in out.stdout, out.stdout
+    assert "replay_wait_s: no replay server alive for run 'alone' for 3 s" in out.stderr
+    assert "checkpointing and exiting" in out.stdout
     assert time.monotonic() - t0 < 60
     assert (run_dir / "checkpoints" / "latest.pt").exists()
 

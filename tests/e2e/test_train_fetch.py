@@ -35,7 +35,23 @@ def _check_run_dir(run_dir, n_actors):
     assert (run_dir / "checkpoints" / "latest.pt").exists()
     assert list((run_dir / "tb").glob("events.out.tfevents.*"))
     assert processes_mentioning(str(run_dir)) == []
+    _check_policy_lag(header, rows)
     return last
+
+
+def _check_policy_lag(header: list[str], rows: list[dict]) -> None:
+    """policy_lag_min / mean / max: learner version at insert minus the episodes' (empty in rows without episodes)."""
+    assert {"policy_lag_min", "policy_lag_mean", "policy_lag_max"} <= set(header)
+    lagged = [r for r in rows if r["policy_lag_mean"] is not None]
+    assert lagged, "no row with a policy lag"
+    for r in rows:
+        cols = (r["policy_lag_min"], r["policy_lag_mean"], r["policy_lag_max"])
+        assert all(c is None for c in cols) or all(c is not None for c in cols), r
+    for r in lagged:
+        assert 0 <= r["policy_lag_min"] <= r["policy_lag_mean"] <= r["policy_lag_max"] <= r["policy_version"], r
+    # Sane for FetchReach on this machine: a broadcast every 20 updates, an actor's round of episodes well under the
+    # time of 50 broadcasts
+    assert sum(r["policy_lag_mean"] for r in lagged) / len(lagged) < 50, lagged
 
 
 # Two actors keep 2 envs each: 4 environments in all, like the one-actor default (2 x 4 = 8 environments learns FetchReach

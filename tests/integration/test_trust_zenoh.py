@@ -164,6 +164,7 @@ def test_an_actors_credentials_cannot_publish_weights_or_control_or_sample(tmp_p
 
         wait_until(learner_weights_arrive, interval=0.1, what="the learner's weights")
         assert all(w == good.encode() for w in heard["weights"])  # never the actor's version 99
+        wait_until(lambda: run.svc.learner_version == good.policy_version, what="the replay server to follow them")
         assert heard["control"] == [] and not run.server.stop_event.is_set()
         assert all(Stats.decode(p).values["insert_allowed"] is True for p in heard["replay_stats"])
         assert key_alive(RUN, "learner") not in heard["alive"]  # the actor cannot pose as the learner
@@ -238,6 +239,8 @@ def test_deploy_configs_a_router_between_every_role(tmp_path, tiny_spec):
             return bool(got)
 
         wait_until(weights_arrive, interval=0.1, what="the learner's weights at the actor, through the router")
+        # the replay role may subscribe to the weights (their version is its policy-lag reference)
+        wait_until(lambda: svc.learner_version == 7, what="the weights' version at the replay server")
         assert not server.stop_event.is_set()
 
 
