@@ -93,6 +93,10 @@ def test_status_sees_actor_replay_and_learner_then_sigint_stops_everything(tmp_p
         assert snap["replay"]["seen"] and snap["replay"]["capacity"] > 0
         assert [a["ident"] for a in snap["actors"]] == ["0"] and snap["actors"][0]["alive"] is True
         assert snap["actors_alive"] == 1
+        # nobody waits; the replay server reports its recent episodes' policy lag (None while it has counted none)
+        assert snap["learner"]["waiting_for"] == "" and snap["actors"][0]["waiting_for_replay"] is False
+        assert snap["actors"][0]["episodes_held"] == 0 and "policy_lag_max" in snap["replay"]
+        assert "policy lag" in status.stdout and "waiting for" in status.stdout
         assert "learner" in status.stdout and "actors" in status.stdout  # the table, before the JSON
 
         # Without a run id, the single run heard on the network is the one shown; the run's credentials (its
