@@ -316,6 +316,7 @@ class ActorProcess:
             self._send(eps)
         else:
             self.held.add(eps)  # the oldest beyond max_held_episodes are dropped (and counted)
+            self._replay_missing(time.monotonic())  # the wait starts (and is said) with the first round held
         self._stats_if_due()
         return eps.n * eps.horizon
 
