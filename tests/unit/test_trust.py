@@ -47,6 +47,10 @@ def test_access_control_allows_each_role_its_grants_only():
     # actors hear the learner's and each other's liveliness (start-up wait; derived ids skip the live ones)
     assert allowed("actor", "ingress", "liveliness_query") == {
         "coop/r1/alive/replay/0", "coop/r1/alive/learner/0", "coop/r1/alive/actor/*"}
+    # the replay server follows the learner's version in its weights broadcasts, and may not publish any
+    assert "coop/r1/weights" in allowed("replay", "ingress", "declare_subscriber")
+    assert "coop/r1/weights" in allowed("replay", "egress", "put")
+    assert allowed("replay", "ingress", "put") == {"coop/r1/stats/replay/0"}
     assert {s["id"] for s in acl["subjects"]} == {f"{r}-by-{k}" for r in ROLES for k in ("username", "cert")}
 
 
