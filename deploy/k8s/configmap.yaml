@@ -1,0 +1,44 @@
+# The run: its id (every key is namespaced by it; the run directory is /runs/<id> on the PVCs), its endpoints
+# and its recipe.
+# A new run: change COOP_RUN_ID (and the recipe), then `kubectl apply -k deploy/k8s` and restart the workloads
+# (`kubectl rollout restart deployment -l app.kubernetes.io/part-of=coop-rl`).
+# recipe.toml is deploy/fetch_push.toml (tests/unit/test_deploy.py keeps them equal); another recipe:
+#   kubectl create configmap coop-recipe --from-file=recipe.toml=deploy/robosuite_lift.toml --dry-run=client -o yaml | kubectl apply -f -
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: coop-run
+data:
+  COOP_RUN_ID: push1
+  # Where the router listens and where every component reaches it (the Service coop-router). The tls component
+  # (tls/kustomization.yaml) turns both to tls/.
+  COOP_LISTEN: tcp/0.0.0.0:7447
+  COOP_ENDPOINT: tcp/coop-router:7447
+---
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: coop-recipe
+data:
+  recipe.toml: |
+    # FetchPush-v4 with the baselines recipe at the effective batch of its 2-worker runs (see docs/results.md):
+    #   coop train --config deploy/fetch_push.toml --run-dir runs/push
+    # Measured on a 2-core machine: 50% eval success at 420k env steps (29 min), 90% at 550k (39 min).
+    [run]
+    actors = 2
+    total_env_steps = 800000
+    eval_every = 10000
+    eval_episodes = 20
+
+    [env]
+    env = "FetchPush-v4"
+
+    [actor]
+    envs_per_actor = 2
+
+    [replay]
+    capacity = 1000000
+    samples_per_insert = 100.0
+
+    [learner]
+    batch_size = 512
