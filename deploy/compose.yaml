@@ -31,6 +31,8 @@
 # (restart: on-failure); the router stays up for the next run. A learner that crashes is restarted and resumes
 # from its checkpoint (deploy/learner.sh); the replay server restarts from its snapshot in the same volume.
 
+name: coop-rl  # the project: containers coop-rl-learner-1, ..., the volume coop-rl_runs
+
 x-coop: &coop
   image: ${COOP_IMAGE:-coop-rl:cpu}
   build:
@@ -42,6 +44,7 @@ x-coop: &coop
   environment:
     OMP_NUM_THREADS: "1"
   volumes:
+    # deploy/certs, read by deploy/zenoh/ROLE.json5 when COOP_TLS is set (Docker creates it empty where it is missing)
     - ./certs:/opt/coop-rl/deploy/certs:ro
 
 services:

@@ -4,6 +4,9 @@
 #   component 1: CPU nodes, one actor per task (srun), each a client of the router on component 0's node.
 #
 #   sbatch deploy/slurm/coop.sbatch                   # from the repository root, with coop installed (README)
+#
+# sbatch and srun pass the submitting shell's environment on: activate the environment coop is installed in (on
+# storage every node sees) before sbatch.
 #   COOP_RUN_ID=lift1 COOP_CONFIG=deploy/robosuite_lift.toml sbatch deploy/slurm/coop.sbatch
 #
 # Settings (environment of sbatch, which passes it on; defaults in the script below): COOP_RUN_ID (default
