@@ -65,8 +65,8 @@ def remove_stale() -> list[str]:
 
 def netns_problem() -> str | None:
     """Why these tests cannot make hosts here (None when they can): not root, no `ip`, or no network namespaces,
-    veth pairs or bridges in this kernel or container. Tries it: one namespace with a bridge and a veth pair, deleted
-    again."""
+    veth pairs or bridges in this kernel or container, or no tmpfs mount inside one (each host's own /dev/shm: see
+    tests/multihost/cluster.py). Tries it: one namespace with a bridge and a veth pair, deleted again."""
     if os.geteuid() != 0:
         return "network namespaces need root: run `sudo python -m pytest -q tests/multihost`"
     if shutil.which("ip") is None:
@@ -76,6 +76,7 @@ def netns_problem() -> str | None:
         ip("netns", "add", probe)
         ip("-n", probe, "link", "add", "br0", "type", "bridge")
         ip("-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1")
+        ip("netns", "exec", probe, "mount", "-t", "tmpfs", "-o", "size=1m", "coopmh-probe", "/dev/shm")
     except (RuntimeError, OSError, subprocess.TimeoutExpired) as e:
         return f"cannot make network namespaces with a bridge and veth pairs here: {e}"
     finally:

@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from tests.multihost import netns
 from tests.multihost.netns import PREFIX, Hosts, ip, list_namespaces, remove_stale
 
 # Accept one connection on (host, port) and print what the other side sent.
@@ -95,3 +96,11 @@ def test_leftovers_of_a_crashed_session_are_removed_and_live_sessions_kept(netns
     finally:
         for name in (stale, live, other):
             ip("netns", "del", name, check=False)
+
+
+def test_the_skip_reason_names_what_is_missing(monkeypatch):
+    monkeypatch.setattr(netns.os, "geteuid", lambda: 1000)
+    assert "sudo python -m pytest -q tests/multihost" in netns.netns_problem()
+    monkeypatch.setattr(netns.os, "geteuid", lambda: 0)
+    monkeypatch.setattr(netns.shutil, "which", lambda name: None)
+    assert "iproute2" in netns.netns_problem()
