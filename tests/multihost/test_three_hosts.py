@@ -5,8 +5,10 @@
 Host A (10.77.0.1, the hub: a bridge) runs `coop router` (listening on tcp/10.77.0.1:7447), `coop replay`,
 `coop learner` and an observer (tests/multihost/observer.py: what reaches host A, with times); host B (10.77.0.2)
 runs one `coop actor`, host C (10.77.0.3) one, and later a second. Every component is started by hand as in
-deploy/README.md (`ip netns exec NS coop ...`, all connecting to A's address) and in Zenoh's default peer mode, so
-the actors also link directly to A's components (Zenoh gossip). The actors on B and C have a /dev/shm of their own,
+deploy/README.md (`ip netns exec NS coop ...`, all connecting to A's address); the actors are clients of the router
+(`--mode client`, as in deploy/zenoh/actor.json5), A's components peers. COOP_MULTIHOST_ACTOR_MODE=peer makes the
+actors peers too, which then also link directly to A's components (Zenoh gossip): see "Across hosts" in
+docs/design.md for what goes wrong after an outage that way. The actors on B and C have a /dev/shm of their own,
 as separate machines would: every payload crosses the veth (`weights_via_shm` stays 0). These components run open (no
 --zenoh-config, no credentials): acceptable here because the namespaces' network reaches nothing but themselves.
 
