@@ -17,7 +17,7 @@ One run, in phases that build on each other (the tests run in file order; each p
 
 1. training proceeds with the actors on B and C (the learner counts both alive; both actors' episodes reach A);
 2. an actor started later on C: its episodes arrive -- and it should act with the current weights from its first
-   episode (xfail until late-join weights land);
+   episode (it fetches them from the learner's weights/latest queryable);
 3. the learner is killed (SIGKILL) and restarted with `--resume`: the actors on B and C follow its new weights;
 4. B's link is taken down for 20 s and brought back: B's actor reconnects by itself and the replay server's counts
    stay consistent -- and every episode B collected meanwhile should arrive (xfail until actors hold and resend);
@@ -215,8 +215,6 @@ def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
     assert not replay_consistent(obs), replay_consistent(obs)
 
 
-@pytest.mark.xfail(strict=True, reason="needs weights15 (late-join weights): today an actor gets weights only from a "
-                                       "broadcast made after it subscribed, so its first episode is random (version 0)")
 def test_the_late_actor_acts_with_the_current_weights_from_its_first_episode(run):
     late = PHASES.get("late")
     assert late is not None, "the late-actor phase did not run"
