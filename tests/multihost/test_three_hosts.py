@@ -20,7 +20,8 @@ One run, in phases that build on each other (the tests run in file order; each p
    episode (it fetches them from the learner's weights/latest queryable);
 3. the learner is killed (SIGKILL) and restarted with `--resume`: the actors on B and C follow its new weights;
 4. B's link is taken down for 20 s and brought back: B's actor reconnects by itself and the replay server's counts
-   stay consistent -- and every episode B collected meanwhile should arrive (xfail until actors hold and resend);
+   stay consistent -- and every episode B collected meanwhile should arrive (xfail: what B put into its Zenoh
+   session before it noticed the outage is lost with that session);
 5. the learner is stopped (SIGTERM, as an operator ends a run): its stop message ends every component on every host,
    each exits 0, and the namespaces are removed (they are also removed, by the fixture, when anything fails).
 
@@ -37,6 +38,7 @@ so that actors never wait for the learner and the timings measure the network an
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sys
 import time
@@ -212,6 +214,9 @@ def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
              f"{first_t - late.started:.1f} s, policy_version {first_version} (current: {current})")
     measured("late actor: wait for weights (launch -> first episode acted with weights)",
              f"{weighted[0] - late.started:.1f} s" if weighted else "no weights yet (none broadcast since it started)")
+    own = re.search(r"holding weights version .*", late.tail(20000))  # the actor's own account, where it gives one
+    if own:
+        measured("late actor: its log", own.group(0))
     assert not replay_consistent(obs), replay_consistent(obs)
 
 
@@ -290,7 +295,7 @@ def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
     c_gap = max(b - a for a, b in zip(arrivals, arrivals[1:], strict=False))
     measured("while B was cut off", f"the learner's updates stood still for {longest:.1f} s at most, C's episodes "
              f"stopped reaching A for {c_gap:.1f} s at most ({OUTAGE_S:.0f} s outage, actors in {ACTOR_MODE} mode)")
-    measured("episodes B collected that did not reach A (so far)", str(lost))
+    measured("episodes B put that did not reach A (so far)", str(lost))
     assert run.procs["actor_b"].alive(), run.report(["actor_b"])
     # B follows the learner's weights again (broadcast every 20 updates)
     wait(run, lambda: any(e[1] >= max(versions_published(run.observed(), 0, t_up)) for e in
@@ -300,18 +305,20 @@ def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
     assert not replay_consistent(obs), replay_consistent(obs)
 
 
-@pytest.mark.xfail(strict=True, reason="needs lag15 (actors hold and resend episodes while no replay server is "
-                                       "reachable): today what B put while cut off is lost with its Zenoh session")
+@pytest.mark.xfail(strict=True, reason="an actor holds episodes only once it sees the replay server gone (its "
+                                       "liveliness, the publisher's matching status), i.e. when Zenoh closes the "
+                                       "dead session (~10 s, the lease); what it put into that session before is "
+                                       "lost with it (8 of B's episodes in a 20 s outage)")
 def test_every_episode_b_collected_while_cut_off_arrives(run):
     assert "outage" in PHASES, "the link-down phase did not run"
-    # B's stats count its episodes after putting them, on the same session: once every one has arrived, A has heard
-    # at least as many from B as B's latest stats say it collected.
+    # B's stats count the episodes it has put (held ones once it sends them), on the same session and after the put:
+    # once every one has arrived, A has heard at least as many from B as B's latest stats say it put.
     try:
         wait_until(lambda: (lambda o: episode_count(o, B) >= stats(o, "actor", B)["episodes"])(run.observed()),
                    timeout=20.0, interval=0.2, what="B's held episodes")
     except AssertionError:
         obs = run.observed()
-        raise AssertionError(f"B collected {stats(obs, 'actor', B)['episodes']} episodes, "
+        raise AssertionError(f"B put {stats(obs, 'actor', B)['episodes']} episodes, "
                              f"A heard {episode_count(obs, B)}") from None
 
 
