@@ -470,6 +470,10 @@ def _readme_install() -> tuple[str, str]:
     return m.group(1), m.group(2)
 
 
+# What .ci/run installs for the test suite only, not to run coop: iproute2 (`ip netns`) for tests/multihost/.
+CI_TEST_ONLY_APT = {"iproute2"}
+
+
 def _apt_packages(lines: list[str]) -> set[str]:
     pkgs = set()
     for line in lines:
@@ -487,7 +491,7 @@ def test_dockerfile_installs_what_the_readme_and_ci_install(dockerfile):
     assert any(f'-e ".[{extras}]"' in line for line in pip), f"{dockerfile.name}: no `pip install -e \".[{extras}]\"`"
     assert torch_pin in (REPO / ".ci" / "run").read_text()
     ci_lines = _joined_lines(REPO / ".ci" / "run")
-    assert _apt_packages(lines) == _apt_packages(ci_lines) != set()
+    assert _apt_packages(lines) == _apt_packages(ci_lines) - CI_TEST_ONLY_APT != set()
     assert any(re.match(r"ENV\b.*\bMUJOCO_GL=osmesa\b", line) for line in lines)
     assert any("MUJOCO_GL=osmesa" in line for line in ci_lines)
     # a base image whose Python the project supports
