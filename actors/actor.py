@@ -201,7 +201,7 @@ class ActorProcess:
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
         self.weights = WeightsSlot(
             self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections, spec=self.spec,
-            log=lambda line: self._say(f"[actor {self.ident}] {line}"),
+            log=self._say,
         )
         self.policy: NumpyPolicy | None = None
         self._policy_weights: Weights | None = None  # the Weights `policy` was built from
@@ -254,8 +254,8 @@ class ActorProcess:
                 except MessageError:
                     pass  # a token that is no actor's holds no id
         actor_id = derived_actor_id(zid, taken)
-        self._say(f"[actor {actor_id}] id {actor_id} derived from Zenoh session {zid} ({len(taken)} other actor(s) "
-                  "alive in the run); pass --actor-id to choose one")
+        self._say(f"id {actor_id} derived from Zenoh session {zid} ({len(taken)} other actor(s) "
+                  "alive in the run); pass --actor-id to choose one", ident=actor_id)
         return actor_id, session_salt(zid)
 
     def _on_learner_alive(self, sample: zenoh.Sample) -> None:
@@ -296,22 +296,14 @@ class ActorProcess:
         w = self.weights.latest
         if w is not None:
             held = self.weights.held_at
-            self._say(f"[actor {self.ident}] holding weights version {w.policy_version} of learner incarnation "
+            self._say(f"holding weights version {w.policy_version} of learner incarnation "
                       f"{w.incarnation}, {held - self._t_start:.2f} s after start (waited {max(0.0, held - t0):.2f} s "
                       "for them)")
         elif not self.stop.is_set():
             why = ("no learner alive" if not self._learner_alive.is_set()
                    else f"no weights from the learner within {self.cfg.weights_wait_s:g} s (--weights-wait-s)")
-            self._say(f"[actor {self.ident}] {why}: acting at random until its first broadcast")
+            self._say(f"{why}: acting at random until its first broadcast")
         return w is not None
-
-    @staticmethod
-    def _say(line: str) -> None:
-        """Print one line; a broken stdout (the launcher died and took the pipe) is not an error."""
-        try:
-            print(line, flush=True)
-        except (OSError, ValueError):
-            pass
 
     # ------------------------------------------------------------------ callbacks
     def _on_replay_stats(self, sample: zenoh.Sample) -> None:
@@ -475,9 +467,11 @@ class ActorProcess:
             self.publish_stats()
             self._next_stats = time.monotonic() + self.cfg.stats_every_s
 
-    def _say(self, line: str) -> None:
+    def _say(self, line: str, ident: int | str | None = None) -> None:
+        """Print one line prefixed with the actor's id (`ident` before it is known); a broken stdout (the launcher
+        died and took the pipe) is not an error."""
         try:
-            print(f"[actor {self.ident}] {line}", flush=True)
+            print(f"[actor {self.ident if ident is None else ident}] {line}", flush=True)
         except (OSError, ValueError):
             pass  # stdout went away with the launcher
 
