@@ -14,11 +14,15 @@ Call loop::
         reset the M environments; step them T times in lockstep with explore(pi(o, g)) -- the newest weights are
         picked up between steps as they arrive (a reference swap, never a wait); the action stored is the one each
         env executes (`executed_action_fn`: clipped, held arms zeroed)
-        put the M episodes (one `Episodes` message) on the episodes key, or hold them if the replay server is gone
+        put the M episodes (one `Episodes` message, numbered: sender nonce, seq) on the episodes key, or hold them
+            if the replay server is gone; a put message is kept until the replay server acknowledges it
+            (`actors.unacked`), and what is unacknowledged is resent, oldest first, when a replay server is reachable
+            again after a loss or when the oldest has waited ack_timeout_s (docs/design.md, "Delivery of episodes")
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import threading
 import time
@@ -29,14 +33,17 @@ import numpy as np
 import zenoh
 
 from actors.held import HeldEpisodes
+from actors.unacked import UnackedEpisodes
 from common.envs import EnvSpec, env_spec, make_env
 from common.messages import (
     MAX_ACTOR_ID,
+    Ack,
     Control,
     Episodes,
     MessageError,
     Stats,
     Weights,
+    key_ack,
     key_alive,
     key_alive_all,
     key_control,
@@ -44,6 +51,7 @@ from common.messages import (
     key_stats,
     key_weights,
     key_weights_latest,
+    new_sender_nonce,
 )
 from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
@@ -212,6 +220,16 @@ class ActorProcess:
         # Episodes collected while no replay server is alive wait here (actors/held.py) until one is back.
         self.held = HeldEpisodes(self.cfg.max_held_episodes)
         self.held_episodes_sent = 0  # episodes sent late, after being held
+        # Acknowledged delivery: this process's sender nonce and its puts' numbers; what is put stays in `unacked`
+        # (bounded with `held` by max_held_episodes) until the replay server's Ack covers it.
+        self.sender = new_sender_nonce()
+        self.seq = 0
+        self.unacked = UnackedEpisodes()
+        self.episodes_resent = 0
+        self.messages_resent = 0
+        self.acks_other = 0  # acks for another sender (a predecessor with this actor id)
+        self._replay_losses = 0  # liveliness deletions of the replay server's token heard (callback thread)
+        self._losses_seen = 0
         self._missing_since: float | None = None  # since when no replay server has been reachable (None: one is)
         self._paused_said = False
         self.env_steps = 0
@@ -230,6 +248,7 @@ class ActorProcess:
             session.declare_subscriber(key_weights(run_id), self.weights.on_sample),
             session.declare_subscriber(key_stats(run_id, "replay"), guarded(self._on_replay_stats, rej, "replay_stats")),
             session.declare_subscriber(key_control(run_id), guarded(self._on_control, rej, "control")),
+            session.declare_subscriber(key_ack(run_id, self.actor_id), guarded(self._on_ack, rej, "ack")),
             session.liveliness().declare_subscriber(
                 key_alive(run_id, "replay"), guarded(self._on_replay_alive, rej, "liveliness"), history=True
             ),
@@ -327,10 +346,20 @@ class ActorProcess:
         if Control.decode(sample.payload.to_bytes()).command == "stop":
             self.stop.set()
 
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        ack = Ack.decode(sample.payload.to_bytes())
+        if ack.actor_id != self.actor_id:
+            raise MessageError(f"actor_id: {ack.actor_id} on actor {self.actor_id}'s ack key", reason="actor_id.mismatch")
+        if ack.sender != self.sender:
+            self.acks_other += 1  # for a predecessor with this id: not ours to forget
+            return
+        self.unacked.ack(ack.seq)
+
     def _on_replay_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._replay_alive.set()
         else:
+            self._replay_losses += 1  # what was put before may be lost with the link: resend when one is back
             self._replay_alive.clear()
             self._flow_open.set()  # a gone server's hold-back is void; the next one says its own at once
 
@@ -415,7 +444,7 @@ class ActorProcess:
                     self._stats_if_due()
                 continue
             self._replay_missing(now)
-            if not self.held.full:
+            if not self._hold_full():
                 return True  # collect, and hold the round
             if not self._paused_said:
                 self._paused_said = True
@@ -437,12 +466,40 @@ class ActorProcess:
                 f"(start_timeout_s); {len(self.held)} held episodes not sent"
             )
 
+    def _hold_full(self) -> bool:
+        """max_held_episodes bounds what is held and what is unacknowledged together."""
+        return len(self.held) + len(self.unacked) >= self.held.capacity
+
+    def _trim(self) -> None:
+        """Within max_held_episodes: the oldest unacknowledged go first (they are older than anything held)."""
+        while len(self.held) + len(self.unacked) > self.held.capacity and self.unacked.drop_oldest():
+            pass
+
     def _replay_back(self, now: float) -> None:
-        if self._missing_since is not None:
+        resend = self._missing_since is not None
+        if resend:
             sending = f": sending {len(self.held)} held episodes" if len(self.held) else ""
-            self._say(f"a replay server is alive after {now - self._missing_since:.1f} s{sending}")
+            unacked = f", resending {len(self.unacked)} unacknowledged" if len(self.unacked) else ""
+            self._say(f"a replay server is alive after {now - self._missing_since:.1f} s{sending}{unacked}")
             self._missing_since, self._paused_said = None, False
+        self._deliver(now, resend)
+
+    def _deliver(self, now: float, resend: bool = False) -> None:
+        """Before anything new: resend what is unacknowledged (after a loss of the replay server, or when its oldest
+        has waited ack_timeout_s), then send what is held, oldest first."""
+        losses = self._replay_losses
+        if resend or losses != self._losses_seen or self.unacked.due(now, self.cfg.ack_timeout_s):
+            self._losses_seen = losses
+            self._resend_unacked(now)
         self._send_held()
+
+    def _resend_unacked(self, now: float) -> None:
+        for u in self.unacked.for_resend(now):
+            if not self.replay_reachable() or self.stop.is_set():
+                break
+            self._pub.put(u.payload)
+            self.messages_resent += 1
+            self.episodes_resent += u.n
 
     def _send_held(self) -> None:
         """What is held, oldest first, while the replay server stays reachable."""
@@ -452,7 +509,14 @@ class ActorProcess:
             self.held_episodes_sent += eps.n
 
     def _send(self, eps: Episodes) -> None:
-        self._pub.put(eps.encode())
+        """Number the message, keep it until acknowledged, put it."""
+        self.seq += 1
+        eps = dataclasses.replace(eps, sender=self.sender, seq=self.seq)
+        payload = eps.encode()
+        if self.held.capacity > 0:  # max_held_episodes 0: keep nothing, resend nothing
+            self.unacked.add(self.seq, eps.n, payload, time.monotonic())  # before the put: its ack cannot come first
+            self._trim()
+        self._pub.put(payload)
         self.env_steps += eps.n * eps.horizon
         self.episodes += eps.n
         self._success.extend(eps.success.tolist())
@@ -462,10 +526,11 @@ class ActorProcess:
         reachable, else hold them; publish stats when due. Returns the env steps done (sent or held)."""
         eps = self.collect(seed)
         if self.replay_reachable():
-            self._send_held()
+            self._deliver(time.monotonic())
             self._send(eps)
         else:
             self.held.add(eps)  # the oldest beyond max_held_episodes are dropped (and counted)
+            self._trim()
             self._replay_missing(time.monotonic())  # the wait starts (and is said) with the first round held
         self._stats_if_due()
         return eps.n * eps.horizon
@@ -500,8 +565,15 @@ class ActorProcess:
             "insert_allowed": self._flow_open.is_set(),
             "waiting_for_replay": self._missing_since is not None,
             "episodes_held": len(self.held),
-            "episodes_dropped": self.held.dropped,
+            "episodes_dropped": self.held.dropped + self.unacked.dropped,
             "held_episodes_sent": self.held_episodes_sent,
+            "sender": self.sender,
+            "last_seq": self.seq,
+            "acked_seq": self.unacked.acked_upto,
+            "episodes_unacked": len(self.unacked),
+            "episodes_resent": self.episodes_resent,
+            "messages_resent": self.messages_resent,
+            "acks_other": self.acks_other,
         }
         self._stats_pub.put(Stats("actor", self.ident, values).encode())
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,9 +191,16 @@ class ActorConfig:
     )
     max_held_episodes: int = _f(
         256,
-        "Episodes an actor holds while no replay server is alive (sent, oldest first, when one is back). It keeps "
-        "stepping until it holds this many, then pauses; a round that does not fit drops the oldest held episodes "
-        "(counted: episodes_dropped). 0: hold none (episodes finished without a replay server are dropped).",
+        "Episodes an actor holds while no replay server is alive (sent, oldest first, when one is back), together "
+        "with those it put that the replay server has not acknowledged yet (resent). It keeps stepping until it "
+        "holds this many, then pauses; a round that does not fit drops the oldest (unacknowledged first; counted: "
+        "episodes_dropped). 0: hold none and resend none.",
+    )
+    ack_timeout_s: float = _f(
+        15.0,
+        "While a replay server is reachable, an episodes message it has not acknowledged after this many seconds is "
+        "resent, with every later one unacknowledged (a short cut that liveliness did not notice); the replay "
+        "server drops the duplicates.",
     )
     grasp_start_prob: float = _f(
         0.0,
@@ -209,6 +217,8 @@ class ActorConfig:
             raise ConfigError(f"weights_wait_s: must be >= 0, got {self.weights_wait_s}")
         if self.max_held_episodes < 0:
             raise ConfigError(f"max_held_episodes: must be >= 0, got {self.max_held_episodes}")
+        if not (math.isfinite(self.ack_timeout_s) and self.ack_timeout_s > 0):
+            raise ConfigError(f"ack_timeout_s: must be finite and > 0, got {self.ack_timeout_s}")
         if self.incarnation < 0:
             raise ConfigError(f"incarnation: must be >= 0, got {self.incarnation}")
         if not 0.0 <= self.grasp_start_prob <= 1.0:

@@ -36,6 +36,8 @@ MAX_NDIM = 4  # our arrays have at most 3 dims
 MAX_ELEMENTS = 1 << 40  # product of an array's non-zero dims: numpy cannot build much bigger shapes even when empty
 MAX_POLICY_VERSION = 2**31 - 1  # 20 broadcasts a second for 3 years; anything above is no learner's counter
 MAX_ACTOR_ID = 2**16 - 1
+MAX_SENDER = 2**63 - 1  # an actor process's sender nonce (`new_sender_nonce`): 63 random bits, fresh at each start
+MAX_SEQ = 2**63 - 1
 MAX_INCARNATION = 2**63 - 1  # a learner incarnation id (`new_incarnation`): 42 bits of milliseconds, 21 random bits
 INCARNATION_RANDOM_BITS = 21
 MAX_ABS_WEIGHT = 1e4  # a trained actor's weights are O(1); 1e4 keeps a 3-layer forward pass far from float32 overflow
@@ -105,6 +107,11 @@ def key_weights_latest(run_id: str) -> str:
     """The learner's queryable: a query (no payload) gets the newest `Weights` the learner published, so an actor that
     joins between two broadcasts acts with current weights at once."""
     return _key(run_id, "weights", "latest")
+
+
+def key_ack(run_id: str, actor_id: int | str) -> str:
+    """The replay server puts `Ack` here for the episodes of actor `actor_id`; that actor subscribes."""
+    return _key(run_id, "ack", str(actor_id))
 
 
 def key_stats(run_id: str, role: str, ident: str | int = "0") -> str:
@@ -221,12 +228,22 @@ def _text(obj: dict, name: str, default: str | None = None, limit: int = MAX_TEX
 
 
 # ------------------------------------------------------------------------------------------------------ episodes
+def new_sender_nonce() -> int:
+    """An actor process's sender nonce: 63 random bits, drawn at each start, so a restarted actor with the same id is
+    a new sender to the replay server's deduplication (never 0: 0 means "no sender")."""
+    return secrets.randbits(63) or 1
+
+
 @dataclass
 class Episodes:
     """A batch of `n` complete episodes of length `T` from one actor.
 
     obs [n, T+1, obs_dim], achieved_goal [n, T+1, goal_dim], desired_goal [n, T, goal_dim], actions [n, T, act_dim],
     success [n] (``info["is_success"]`` at the last step), ep_return [n] (sum of extrinsic rewards).
+
+    sender, seq: acknowledged delivery (docs/design.md, "Delivery of episodes"): the actor process's nonce
+    (`new_sender_nonce`) and the message's number among that sender's puts (1, 2, 3, ...). seq 0 (and a message
+    without the fields, from an older sender) is "not acknowledged": inserted as it comes, never deduplicated.
     """
 
     actor_id: int
@@ -237,6 +254,8 @@ class Episodes:
     actions: np.ndarray
     success: np.ndarray
     ep_return: np.ndarray
+    sender: int = 0
+    seq: int = 0
 
     @property
     def n(self) -> int:
@@ -252,6 +271,8 @@ class Episodes:
             {
                 "actor_id": int(self.actor_id),
                 "policy_version": int(self.policy_version),
+                "sender": int(self.sender),
+                "seq": int(self.seq),
                 **{
                     k: pack_array(np.asarray(getattr(self, k), dtype=np.float32))
                     for k in ("obs", "achieved_goal", "desired_goal", "actions", "success", "ep_return")
@@ -265,6 +286,11 @@ class Episodes:
         o = _decode(payload, "episodes", max_bytes)
         actor_id = _int_in(o, "actor_id", 0, MAX_ACTOR_ID)
         version = _int_in(o, "policy_version", 0, MAX_POLICY_VERSION)
+        # absent in an older sender's messages: 0, not acknowledged; present, they are checked as strictly as the rest
+        sender = _int_in(o, "sender", 0, MAX_SENDER) if "sender" in o else 0
+        seq = _int_in(o, "seq", 0, MAX_SEQ) if "seq" in o else 0
+        if seq and not sender:
+            raise _fail("sender", "range", f"0 with seq {seq}: a numbered message needs its sender's nonce")
         arr = {
             k: unpack_array(o.get(k), k, dtype="<f4", ndim=nd)
             for k, nd in (
@@ -291,7 +317,27 @@ class Episodes:
                 raise _fail(k, "shape", f"shape {arr[k].shape} does not match {n} episodes of {t} steps")
         if arr["achieved_goal"].shape[2] != arr["desired_goal"].shape[2]:
             raise _fail("desired_goal", "shape", "achieved_goal and desired_goal: goal dims differ")
-        return cls(actor_id=actor_id, policy_version=version, **arr)
+        return cls(actor_id=actor_id, policy_version=version, **arr, sender=sender, seq=seq)
+
+
+@dataclass
+class Ack:
+    """The replay server's acknowledgement to actor `actor_id`: of sender `sender`'s messages, every one numbered up
+    to `seq` (the highest it inserted, rejected or found a duplicate) has been received; the actor forgets them."""
+
+    actor_id: int
+    sender: int
+    seq: int
+
+    def encode(self) -> bytes:
+        return _encode("ack", {"actor_id": int(self.actor_id), "sender": int(self.sender), "seq": int(self.seq)})
+
+    @classmethod
+    @_only_message_errors("ack")
+    def decode(cls, payload: bytes) -> Ack:
+        o = _decode(payload, "ack", 4096)
+        return cls(_int_in(o, "actor_id", 0, MAX_ACTOR_ID), _int_in(o, "sender", 1, MAX_SENDER),
+                   _int_in(o, "seq", 1, MAX_SEQ))
 
 
 # -------------------------------------------------------------------------------------------------------- batches

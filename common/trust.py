@@ -17,9 +17,9 @@ Roles and what each may do (everything else is denied):
 
 | role    | puts                                   | subscribes to / queries                                 |
 | ------- | -------------------------------------- | ------------------------------------------------------- |
-| actor   | episodes, its stats, its liveliness    | weights, control, replay stats; the newest weights (query weights/latest); replay, learner and actor liveliness |
+| actor   | episodes, its stats, its liveliness    | weights, control, replay stats, acks; the newest weights (query weights/latest); replay, learner and actor liveliness |
 | learner | weights, control, its stats, liveliness; weights/latest replies (the only role that may answer it) | sample (the only role that may query it), actors' liveliness |
-| replay  | its stats, its liveliness; sample replies | episodes, control, learner stats, weights (version)    |
+| replay  | its stats, its liveliness, acks (the only role that may put them); sample replies | episodes, control, learner stats, weights (version) |
 | status  | nothing                                | every stats and liveliness key of the run               |
 """
 
@@ -39,10 +39,10 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
     "actor": [
         ("ingress", ["put"], ["episodes", "stats/actor/*"]),
         ("ingress", ["liveliness_token"], ["alive/actor/*"]),
-        ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0"]),
+        ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0", "ack/*"]),
         ("ingress", ["query"], ["weights/latest"]),
         ("ingress", _LIVE, ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
-        ("egress", ["put"], ["weights", "control", "stats/replay/0"]),
+        ("egress", ["put"], ["weights", "control", "stats/replay/0", "ack/*"]),
         ("egress", ["reply"], ["weights/latest"]),
         ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
         ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*", "stats/**"]),
@@ -65,13 +65,13 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("ingress", ["declare_subscriber"], ["episodes", "control", "stats/learner/0", "weights"]),
         ("ingress", ["declare_queryable"], ["sample"]),
         ("ingress", ["reply"], ["sample"]),
-        ("ingress", ["put"], ["stats/replay/0"]),
+        ("ingress", ["put"], ["stats/replay/0", "ack/*"]),
         ("ingress", ["liveliness_token"], ["alive/replay/0"]),
         ("ingress", _LIVE, ["alive/replay/0"]),
         ("egress", ["put"], ["episodes", "control", "stats/learner/0", "weights"]),
         ("egress", ["query"], ["sample"]),
         ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
-        ("egress", ["declare_subscriber"], ["stats/replay/0", "stats/**"]),
+        ("egress", ["declare_subscriber"], ["stats/replay/0", "stats/**", "ack/*"]),
     ],
     "status": [
         ("ingress", ["declare_subscriber"], ["stats/**"]),

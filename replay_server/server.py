@@ -1,6 +1,7 @@
 """The replay server's Zenoh front end: episodes in (subscriber), batches out (queryable), flow and stats out.
 
-Call loop: actors put `Episodes` on `key_episodes`; the learner sends `BatchRequest` queries to `key_sample` and gets
+Call loop: actors put `Episodes` on `key_episodes` (each numbered one is acknowledged with an `Ack` on
+`key_ack(run, actor_id)`, docs/design.md "Delivery of episodes"); the learner sends `BatchRequest` queries to `key_sample` and gets
 `Batches` replies (or a 'wait' error when the rate limiter holds sampling back); every `stats_every_s`, and at once
 whenever insert permission flips, the server puts its `Stats` (with `insert_allowed`) on `key_stats(run, 'replay')`.
 It follows the learner's policy version (the header of each `Weights` broadcast, and the learner's stats): the
@@ -16,11 +17,13 @@ import time
 import zenoh
 
 from common.messages import (
+    Ack,
     BatchRequest,
     Control,
     MessageError,
     Stats,
     Weights,
+    key_ack,
     key_alive,
     key_control,
     key_episodes,
@@ -53,6 +56,8 @@ class ReplayServer:
         self._queries: queue.Queue = queue.Queue(maxsize=cfg.max_pending_requests or 16)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "replay"), congestion_control=zenoh.CongestionControl.BLOCK)
         service._on_flow_change = lambda allowed: self.publish_stats()
+        self.acks_sent = 0
+        service.on_ack = self._put_ack
         # Every callback is guarded: a message that breaks one is counted, never raised into Zenoh's thread.
         self._sub = session.declare_subscriber(key_episodes(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
         self._queryable = session.declare_queryable(key_sample(run_id), guarded(self._on_query, self.rejections, "batch_request"))
@@ -72,6 +77,12 @@ class ReplayServer:
         if via_shared_memory(sample.payload):
             self.episodes_via_shm += 1
         self.service.insert_payload(sample.payload.to_bytes())
+
+    def _put_ack(self, ack: Ack) -> None:
+        """One ack per numbered message received, from the subscriber's thread: an actor puts one message per round
+        (a few a second at most), so acks are not coalesced."""
+        self.session.put(key_ack(self.run_id, ack.actor_id), ack.encode())
+        self.acks_sent += 1
 
     @property
     def bad_requests(self) -> int:
@@ -135,6 +146,7 @@ class ReplayServer:
         values["bad_requests"] = self.bad_requests
         values["episode_messages"] = self.episode_messages
         values["episodes_via_shm"] = self.episodes_via_shm
+        values["acks_sent"] = self.acks_sent
         self._stats_pub.put(Stats("replay", "0", values).encode())
 
     def run(self, external_stop: threading.Event | None = None) -> None:
@@ -149,6 +161,7 @@ class ReplayServer:
 
     def close(self) -> None:
         self.stop_event.set()
+        self.service.on_ack = None
         self.service.close()
         self._worker.join(timeout=2.0)
         for entity in (self._sub, self._queryable, self._control, self._learner, self._weights, self._token,

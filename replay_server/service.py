@@ -15,11 +15,12 @@ import numpy as np
 
 from common.config import ReplayConfig
 from common.envs import EnvSpec
-from common.messages import Batches, Episodes, MessageError, ReplayStatus
+from common.messages import Ack, Batches, Episodes, MessageError, ReplayStatus
 from common.policy_lag import LagSummary, episode_lag
 from common.rejections import Rejections
 from common.validation import check_episodes
 from replay_server.buffer import EpisodeBuffer
+from replay_server.dedup import Arrival, SenderTable
 from replay_server.her import RewardFn
 from replay_server.rate_limiter import RateLimiter
 
@@ -34,6 +35,7 @@ class ReplayService:
         reward_fn: RewardFn,
         seed: int = 0,
         on_flow_change: Callable[[bool], None] | None = None,
+        on_ack: Callable[[Ack], None] | None = None,
     ) -> None:
         self.spec = spec
         self.cfg = cfg
@@ -62,13 +64,24 @@ class ReplayService:
         self._returns = deque(maxlen=100)
         self._on_flow_change = on_flow_change
         self._flow_state = True
+        # Acknowledged delivery (docs/design.md, "Delivery of episodes"): numbered messages are deduplicated per
+        # sender, and each one received (inserted, rejected or a duplicate) is acknowledged through `on_ack`.
+        self.on_ack = on_ack
+        self.senders = SenderTable()  # under _insert_lock, so a snapshot's table matches its episodes
+        self.duplicate_messages = 0
+        self.episodes_duplicate = 0
+        self.episode_gaps = 0
         self.started = time.monotonic()
         self._rate_base = (0, 0)  # (inserted, samples) when this server started: restored counts are not its rate
 
     # ------------------------------------------------------------------ inserting
     def insert(self, eps: Episodes) -> None:
         """Insert validated episodes; raises ValueError (nothing stored) if they do not fit this buffer."""
-        with self._insert_lock, self._cond:
+        with self._insert_lock:
+            self._insert_locked(eps)
+
+    def _insert_locked(self, eps: Episodes) -> None:
+        with self._cond:
             self.buffer.check_shapes(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
             self.buffer.insert(eps.obs, eps.achieved_goal, eps.desired_goal, eps.actions)
             self.inserted += eps.n * self.buffer.horizon
@@ -120,12 +133,25 @@ class ReplayService:
         )
 
     def insert_payload(self, payload: bytes) -> bool:
-        """Decode, validate against the run and insert one wire message. A bad message is rejected, counted by reason
-        and leaves the buffer untouched; nothing raises."""
+        """Decode, validate against the run and insert one wire message; True when inserted. A bad message is
+        rejected, counted by reason and leaves the buffer untouched; nothing raises. A numbered message (seq > 0) is
+        deduplicated per sender (`replay_server.dedup`): a duplicate is counted, not inserted. Every numbered message
+        that decodes is acknowledged (`on_ack`), a rejected one too, so that its actor does not resend it forever."""
+        ack = None
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
-            self.check(eps)
-            self.insert(eps)
+            with self._insert_lock:
+                if eps.seq:
+                    arrival = self.senders.arrive(eps.actor_id, eps.sender, eps.seq)
+                    ack = Ack(eps.actor_id, eps.sender, self.senders.highest(eps.actor_id, eps.sender))
+                    if arrival is Arrival.DUPLICATE:
+                        self.duplicate_messages += 1
+                        self.episodes_duplicate += eps.n
+                        return False
+                    if arrival is Arrival.GAP:
+                        self.episode_gaps += 1
+                self.check(eps)
+                self._insert_locked(eps)
             return True
         except MessageError as e:
             self.rejections.error("episodes", e)
@@ -133,6 +159,12 @@ class ReplayService:
             self.rejections.reject("episodes", "shape", str(e))
         except Exception as e:  # noqa: BLE001 - one message must not take the server down
             self.rejections.reject("episodes", "internal", f"{type(e).__name__}: {e}")
+        finally:
+            if ack is not None and self.on_ack is not None:
+                try:
+                    self.on_ack(ack)
+                except Exception as e:  # noqa: BLE001 - a failed ack is resent by the actor's timeout
+                    self.rejections.reject("ack", "internal", f"{type(e).__name__}: {e}")
         return False
 
     @property
@@ -249,6 +281,10 @@ class ReplayService:
                 "rng": self._rng.bit_generator.state,
                 "success": list(self._success),
                 "returns": list(self._returns),
+                "senders": self.senders.to_list(),  # under _insert_lock (held by snapshot_state): matches the episodes
+                "duplicate_messages": self.duplicate_messages,
+                "episodes_duplicate": self.episodes_duplicate,
+                "episode_gaps": self.episode_gaps,
                 "spec": {"obs_dim": self.spec.obs_dim, "goal_dim": self.spec.goal_dim,
                          "act_dim": self.spec.act_dim, "horizon": self.spec.horizon},
             }
@@ -272,6 +308,10 @@ class ReplayService:
             self._returns.extend(float(x) for x in meta.get("returns", []))
             if meta.get("rng"):
                 self._rng.bit_generator.state = meta["rng"]
+            self.senders.load(meta.get("senders") or [])  # an older snapshot has none: resent messages insert again
+            self.duplicate_messages = int(meta.get("duplicate_messages", 0))
+            self.episodes_duplicate = int(meta.get("episodes_duplicate", 0))
+            self.episode_gaps = int(meta.get("episode_gaps", 0))
             self._flow_state = self._insert_allowed_locked()
             self._rate_base = (self.inserted, self.samples)
             self._cond.notify_all()
@@ -300,6 +340,10 @@ class ReplayService:
             "sample_rate": (s.samples - self._rate_base[1]) / elapsed,
             "last_reject_reason": self.last_reject_reason[:500],
             "learner_version": self.learner_version,
+            "duplicate_messages": self.duplicate_messages,
+            "episodes_duplicate": self.episodes_duplicate,
+            "episode_gaps": self.episode_gaps,
+            "senders": len(self.senders),
             **self._recent_lag_values(),
             **self.rejections.stats_values(),
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),

@@ -27,6 +27,7 @@ from actors.actor import WeightsSlot
 from common.config import ReplayConfig
 from common.envs import EnvSpec
 from common.messages import (
+    Ack,
     Batches,
     BatchRequest,
     Control,
@@ -78,6 +79,7 @@ def _valid_payloads() -> dict[str, bytes]:
         "weights_version": _weights().encode(),
         "stats": Stats("replay", "0", {"insert_allowed": True, "size": 3}).encode(),
         "control": Control("stop", "done").encode(),
+        "ack": Ack(3, 2**40 + 1, 17).encode(),
     }
 
 
@@ -90,6 +92,7 @@ DECODERS = {
     "weights_version": Weights.peek_version,  # the replay server reads only the header
     "stats": Stats.decode,
     "control": Control.decode,
+    "ack": Ack.decode,
 }
 
 
@@ -177,6 +180,10 @@ def test_fuzz_control_decoder():
     _run_decoder("control")
 
 
+def test_fuzz_ack_decoder():
+    _run_decoder("ack")
+
+
 def test_fuzz_replay_status_from_dict():
     tally: Counter = Counter()
     good = ReplayStatus().to_dict()
@@ -226,6 +233,9 @@ def wild_episodes(draw) -> bytes:
         actions=arr(n, t, a),
         success=draw(hnp.arrays(np.float32, (n,), elements=st.sampled_from([0.0, 1.0, 2.0, -1.0]))),
         ep_return=arr(n),
+        # numbered from two senders (duplicates and gaps among them), or not numbered
+        sender=draw(st.sampled_from([1, 2])),
+        seq=draw(st.integers(0, 6)),
     )
     return e.encode()
 
@@ -245,12 +255,15 @@ def test_fuzz_replay_ingest_counts_every_rejection_and_keeps_its_buffer():
             learner_version["v"] = version
         b = svc.buffer
         before = [a.copy() for a in (b.obs, b.achieved_goal, b.desired_goal, b.actions)]
-        inserted, rejected = svc.inserted, svc.rejected
+        inserted, rejected, duplicates = svc.inserted, svc.rejected, svc.duplicate_messages
         tally["tried"] += 1
         ok = svc.insert_payload(payload)  # must never raise
         if ok:
             tally["accepted"] += 1
             assert svc.rejected == rejected and svc.inserted > inserted
+        elif svc.duplicate_messages > duplicates:  # a numbered message heard before: not inserted, not a rejection
+            tally["duplicate"] += 1
+            assert svc.duplicate_messages == duplicates + 1 and svc.rejected == rejected and svc.inserted == inserted
         else:
             tally["rejected"] += 1
             assert svc.rejected == rejected + 1 and svc.inserted == inserted

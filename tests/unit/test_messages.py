@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from common.messages import (
+    MAX_SENDER,
     SCHEMA_VERSION,
+    Ack,
     Batches,
     BatchRequest,
     Control,
@@ -15,11 +17,13 @@ from common.messages import (
     Stats,
     Weights,
     incarnation_started_s,
+    key_ack,
     key_alive,
     key_episodes,
     key_weights,
     key_weights_latest,
     new_incarnation,
+    new_sender_nonce,
     pack_array,
 )
 from tests.conftest import make_episodes
@@ -123,6 +127,7 @@ def test_keys_are_namespaced_by_run_id():
     assert key_episodes("r1") == "coop/r1/episodes"
     assert key_weights("r2") == "coop/r2/weights"
     assert key_alive("r1", "actor", 3) == "coop/r1/alive/actor/3"
+    assert key_ack("r1", 3) == "coop/r1/ack/3"
     for bad in ("", "a/b", "x*"):
         with pytest.raises(ValueError, match="run_id"):
             key_episodes(bad)
@@ -149,7 +154,8 @@ def test_arrays_numpy_cannot_build_are_message_errors(array, reason):
 
 
 def test_decoders_wrap_unexpected_errors():
-    for decode in (Episodes.decode, Weights.decode, Batches.decode, BatchRequest.decode, Stats.decode, Control.decode):
+    for decode in (Episodes.decode, Weights.decode, Batches.decode, BatchRequest.decode, Stats.decode, Control.decode,
+                   Ack.decode):
         for payload in (None, 12, b"", b"\x93\x01\x02", msgpack.packb({"v": 1.0, "type": "x"})):
             with pytest.raises(MessageError):
                 decode(payload)
@@ -243,3 +249,33 @@ def test_new_incarnations_order_by_start_time_and_never_go_back():
     # resumed from a checkpoint whose incarnation is newer than this clock says (the clock stepped back): still newer
     assert new_incarnation(previous=b, now_s=1.7e9) == b + 1
     assert 0 < new_incarnation() < 2**63 and key_weights_latest("r1") == "coop/r1/weights/latest"
+
+
+def test_episodes_carry_their_sender_and_seq_and_older_messages_are_unnumbered():
+    e = make_episodes(2, 5)
+    e.sender, e.seq = MAX_SENDER, 41
+    d = Episodes.decode(e.encode())
+    assert (d.sender, d.seq) == (MAX_SENDER, 41)
+    old = Episodes.decode(_tamper(e.encode(), sender=None, seq=None))  # an older actor's message
+    assert (old.sender, old.seq) == (0, 0)
+    for field, value, reason in (("seq", -1, "seq.range"), ("seq", 2**63, "seq.range"), ("sender", 2**63, "sender.range"),
+                                 ("sender", -3, "sender.range"), ("seq", True, "seq.type"), ("sender", 1.5, "sender.type"),
+                                 ("sender", 0, "sender.range")):  # a numbered message needs its sender
+        with pytest.raises(MessageError, match=field) as info:
+            Episodes.decode(_tamper(e.encode(), **{field: value}))
+        assert info.value.reason == reason, (field, value)
+    nonces = {new_sender_nonce() for _ in range(100)}
+    assert len(nonces) == 100 and all(1 <= x <= MAX_SENDER for x in nonces)  # 63 random bits: a restart is a new sender
+
+
+def test_ack_round_trip_and_validation():
+    a = Ack(actor_id=3, sender=2**62 + 5, seq=9)
+    assert Ack.decode(a.encode()) == a
+    p = a.encode()
+    for field, value, reason in (("actor_id", 2**20, "actor_id.range"), ("sender", 0, "sender.range"),
+                                 ("seq", 0, "seq.range"), ("seq", "9", "seq.type"), ("sender", None, "sender.missing")):
+        with pytest.raises(MessageError, match=field) as info:
+            Ack.decode(_tamper(p, **{field: value}))  # None: the field dropped
+        assert info.value.reason == reason
+    with pytest.raises(MessageError, match="message type"):
+        Ack.decode(make_episodes(1, 3).encode())

@@ -50,7 +50,13 @@ def test_access_control_allows_each_role_its_grants_only():
     # the replay server follows the learner's version in its weights broadcasts, and may not publish any
     assert "coop/r1/weights" in allowed("replay", "ingress", "declare_subscriber")
     assert "coop/r1/weights" in allowed("replay", "egress", "put")
-    assert allowed("replay", "ingress", "put") == {"coop/r1/stats/replay/0"}
+    assert allowed("replay", "ingress", "put") == {"coop/r1/stats/replay/0", "coop/r1/ack/*"}
+    # acks: only the replay server puts them (actors, the learner and status views may not), actors hear them
+    for role in ("actor", "learner", "status"):
+        assert not any(k.startswith("coop/r1/ack") for k in allowed(role, "ingress", "put"))
+    assert "coop/r1/ack/*" in allowed("actor", "ingress", "declare_subscriber")
+    assert "coop/r1/ack/*" in allowed("actor", "egress", "put")
+    assert "coop/r1/ack/*" in allowed("replay", "egress", "declare_subscriber")  # its puts find the subscribers
     assert {s["id"] for s in acl["subjects"]} == {f"{r}-by-{k}" for r in ROLES for k in ("username", "cert")}
 
 
