@@ -1,7 +1,8 @@
 """A bystander on one host of a multi-host test: it joins the run's Zenoh network like `coop status` and records, with
 wall-clock times, what reaches that host, into a JSON file the test reads (rewritten atomically every 0.2 s):
 
-- every `Episodes` message: [time, policy_version, episodes in it] per actor id (decoded with the real decoder);
+- every `Episodes` message: [time, policy_version, episodes in it, sender, seq] per actor id (decoded with the real
+  decoder; a resent message appears again, with the same sender and seq);
 - every `Weights` message: [time, policy_version];
 - every liveliness change: [time, role, ident, alive];
 - every component's latest `Stats` (its values and when they arrived).
@@ -56,7 +57,7 @@ class Record:
             self._error("episodes")
             return
         with self.lock:
-            self.episodes.setdefault(str(eps.actor_id), []).append([t, eps.policy_version, eps.n])
+            self.episodes.setdefault(str(eps.actor_id), []).append([t, eps.policy_version, eps.n, eps.sender, eps.seq])
 
     def on_weights(self, sample) -> None:
         t = time.time()

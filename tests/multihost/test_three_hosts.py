@@ -20,7 +20,8 @@ One run, in phases that build on each other (the tests run in file order; each p
    episode (it fetches them from the learner's weights/latest queryable);
 3. the learner is killed (SIGKILL) and restarted with `--resume`: the actors on B and C follow its new weights;
 4. B's link is taken down for 20 s and brought back: B's actor reconnects by itself and the replay server's counts
-   stay consistent -- and every episode B collected meanwhile should arrive (xfail until actors hold and resend);
+   stay consistent -- and every episode B collected meanwhile arrives (B holds what it collects while cut off and
+   resends what it put that the replay server did not acknowledge; replay drops the duplicates by sender and seq);
 5. the learner is stopped (SIGTERM, as an operator ends a run): its stop message ends every component on every host,
    each exits 0, and the namespaces are removed (they are also removed, by the fixture, when anything fails).
 
@@ -81,13 +82,27 @@ def measured(name: str, text: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------- reading what A heard
+def first_arrivals(obs: dict, actor: int) -> list[list]:
+    """[time, policy_version, n, sender, seq] of every episodes message from `actor` that reached A, each numbered
+    message once (its first arrival: a resent one arrives again)."""
+    seen, out = set(), []
+    for e in obs["episodes"].get(str(actor), []):
+        if e[4]:  # seq 0: not numbered, never resent
+            if (e[3], e[4]) in seen:
+                continue
+            seen.add((e[3], e[4]))
+        out.append(e)
+    return out
+
+
 def episodes(obs: dict, actor: int, after: float = 0.0) -> list[list]:
-    """[time, policy_version, n] of every episodes message from `actor` that reached A after `after`."""
-    return [e for e in obs["episodes"].get(str(actor), []) if e[0] > after]
+    """[time, policy_version, n, sender, seq] of every episodes message from `actor` first reaching A after `after`."""
+    return [e for e in first_arrivals(obs, actor) if e[0] > after]
 
 
 def episode_count(obs: dict, actor: int) -> int:
-    return sum(e[2] for e in obs["episodes"].get(str(actor), []))
+    """Episodes from `actor` that reached A, each once."""
+    return sum(e[2] for e in first_arrivals(obs, actor))
 
 
 def stats(obs: dict, role: str, ident: int | str = 0) -> dict:
@@ -122,13 +137,17 @@ def replay_consistent(obs: dict) -> list[str]:
         problems.append(f"observer could not decode {obs['errors']}")
     if v["env_steps"] != v["episodes"] * HORIZON:
         problems.append(f"env_steps {v['env_steps']} != {HORIZON} x episodes {v['episodes']}")
-    if v["episodes"] != v["episode_messages"] * ENVS_PER_ACTOR:
-        problems.append(f"episodes {v['episodes']} != {ENVS_PER_ACTOR} x messages {v['episode_messages']}")
+    if v["episodes"] != (v["episode_messages"] - v["duplicate_messages"]) * ENVS_PER_ACTOR:
+        problems.append(f"episodes {v['episodes']} != {ENVS_PER_ACTOR} x (messages {v['episode_messages']} - "
+                        f"duplicates {v['duplicate_messages']})")
+    if v["episode_gaps"]:
+        problems.append(f"replay saw {v['episode_gaps']} gaps in the actors' seqs")
     if v["size"] != v["env_steps"]:
         problems.append(f"size {v['size']} != env_steps {v['env_steps']} (capacity not reached)")
     # The replay server and the observer hear the same episodes on host A: its count at the time of its stats lies
     # between what A had heard half a second before and half a second after.
-    heard = lambda until: sum(e[2] for eps in obs["episodes"].values() for e in eps if e[0] <= until)  # noqa: E731
+    heard = lambda until: sum(e[2] for a in obs["episodes"] for e in first_arrivals(obs, int(a))  # noqa: E731
+                              if e[0] <= until)
     if not heard(t - 0.5) <= v["episodes"] <= heard(t + 0.5):
         problems.append(f"replay holds {v['episodes']} episodes; host A heard {heard(t - 0.5)}..{heard(t + 0.5)}")
     return problems
@@ -300,19 +319,32 @@ def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
     assert not replay_consistent(obs), replay_consistent(obs)
 
 
-@pytest.mark.xfail(strict=True, reason="needs lag15 (actors hold and resend episodes while no replay server is "
-                                       "reachable): today what B put while cut off is lost with its Zenoh session")
 def test_every_episode_b_collected_while_cut_off_arrives(run):
     assert "outage" in PHASES, "the link-down phase did not run"
-    # B's stats count its episodes after putting them, on the same session: once every one has arrived, A has heard
-    # at least as many from B as B's latest stats say it collected.
+    # B numbers its messages (seq 1, 2, ... of its sender nonce) and its stats say the last one it put: once every
+    # one has arrived, A has heard each seq up to it -- none lost with the cut link -- and at least as many episodes
+    # as B's stats say it sent. Resends of what replay already had are counted as duplicates there, not inserted.
+    def missing(o: dict) -> list[int]:
+        v = stats(o, "actor", B)
+        heard = {e[4] for e in first_arrivals(o, B) if e[3] == v["sender"]}
+        return sorted(set(range(1, v["last_seq"] + 1)) - heard)
+
     try:
-        wait_until(lambda: (lambda o: episode_count(o, B) >= stats(o, "actor", B)["episodes"])(run.observed()),
-                   timeout=20.0, interval=0.2, what="B's held episodes")
+        wait_until(lambda: (lambda o: not missing(o) and episode_count(o, B) >= stats(o, "actor", B)["episodes"])(
+            run.observed()), timeout=90.0, interval=0.2, what="B's held and resent episodes")
     except AssertionError:
         obs = run.observed()
-        raise AssertionError(f"B collected {stats(obs, 'actor', B)['episodes']} episodes, "
-                             f"A heard {episode_count(obs, B)}") from None
+        raise AssertionError(f"B sent {stats(obs, 'actor', B)['episodes']} episodes (last seq "
+                             f"{stats(obs, 'actor', B)['last_seq']}), A heard {episode_count(obs, B)}; seqs "
+                             f"missing: {missing(obs)[:20]}") from None
+    obs = run.observed()
+    b, r = stats(obs, "actor", B), stats(obs, "replay")
+    measured("B after the outage: resent / dropped / unacknowledged",
+             f"{b['episodes_resent']} episodes resent ({b['messages_resent']} messages), {b['episodes_dropped']} "
+             f"dropped, {b['episodes_unacked']} unacknowledged; replay: {r['duplicate_messages']} duplicate messages "
+             f"({r['episodes_duplicate']} episodes) not inserted, {r['episode_gaps']} gaps")
+    assert b["episodes_dropped"] == 0, b
+    assert not replay_consistent(obs), replay_consistent(obs)
 
 
 # --------------------------------------------------------------------------------------------------- 5. the end
