@@ -18,9 +18,11 @@ import zenoh
 
 from common.config import ReplayConfig, ZenohConfig
 from common.messages import (
+    Ack,
     BatchRequest,
     Control,
     Stats,
+    key_ack,
     key_alive,
     key_alive_all,
     key_control,
@@ -323,3 +325,30 @@ def test_actors_may_ask_for_the_newest_weights_and_only_the_learner_may_answer(t
                             if r.ok} == {key_alive(RUN, "actor", 4242)}, what="the other actor's token")
         for t in tokens:
             t.undeclare()
+
+
+def test_acks_reach_their_actor_and_only_the_replay_server_may_put_them(tmp_path, tiny_spec):
+    import dataclasses
+
+    with Run(tmp_path, tiny_spec) as run:
+        actor, other_actor = run.session("actor"), run.session("actor")
+        acks: list[Ack] = []
+        other_heard: list[bytes] = []
+        actor.declare_subscriber(key_ack(RUN, 1), lambda s: acks.append(Ack.decode(s.payload.to_bytes())))
+        other_actor.declare_subscriber(key_ack(RUN, 2), lambda s: other_heard.append(s.payload.to_bytes()))
+        pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: pub.matching_status.matching, what="the actor's publisher to match the replay server")
+        eps = dataclasses.replace(make_episodes(1, tiny_spec.horizon, actor_id=1), sender=42, seq=1)
+
+        def acked() -> bool:  # the subscription may reach the hub after the first put: resend, as an actor does
+            pub.put(eps.encode())
+            return bool(acks)
+
+        wait_until(acked, interval=0.2, what="the replay server's ack at the actor")
+        assert acks[0] == Ack(1, 42, 1) and run.svc.buffer.episodes_inserted == 1  # resends were duplicates
+        for _ in range(5):  # an actor may not forge acks for another one (it would make it forget its episodes)
+            actor.put(key_ack(RUN, 2), Ack(2, 7, 10**6).encode())
+        eps2 = dataclasses.replace(make_episodes(1, tiny_spec.horizon, actor_id=2), sender=7, seq=1)
+        pub.put(eps2.encode())  # the replay server's ack on the same key does reach actor 2
+        wait_until(lambda: other_heard, what="the replay server's ack at actor 2")
+        assert [Ack.decode(p) for p in other_heard] == [Ack(2, 7, 1)]
