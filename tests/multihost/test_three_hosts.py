@@ -38,6 +38,7 @@ so that actors never wait for the learner and the timings measure the network an
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sys
 import time
@@ -231,6 +232,9 @@ def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
              f"{first_t - late.started:.1f} s, policy_version {first_version} (current: {current})")
     measured("late actor: wait for weights (launch -> first episode acted with weights)",
              f"{weighted[0] - late.started:.1f} s" if weighted else "no weights yet (none broadcast since it started)")
+    own = re.search(r"holding weights version .*", late.tail(20000))  # the actor's own account, where it gives one
+    if own:
+        measured("late actor: its log", own.group(0))
     assert not replay_consistent(obs), replay_consistent(obs)
 
 
@@ -309,7 +313,7 @@ def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
     c_gap = max(b - a for a, b in zip(arrivals, arrivals[1:], strict=False))
     measured("while B was cut off", f"the learner's updates stood still for {longest:.1f} s at most, C's episodes "
              f"stopped reaching A for {c_gap:.1f} s at most ({OUTAGE_S:.0f} s outage, actors in {ACTOR_MODE} mode)")
-    measured("episodes B collected that did not reach A (so far)", str(lost))
+    measured("episodes B put that did not reach A (so far)", str(lost))
     assert run.procs["actor_b"].alive(), run.report(["actor_b"])
     # B follows the learner's weights again (broadcast every 20 updates)
     wait(run, lambda: any(e[1] >= max(versions_published(run.observed(), 0, t_up)) for e in
