@@ -224,7 +224,7 @@ def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
     wait(run, lambda: run.metrics()[-1]["actors_alive"] == 3, "the learner counting 3 actors alive")
     obs = run.observed()
     t_alive = alive_since(obs, "actor", LATE, 0)
-    first_t, first_version, _ = episodes(obs, LATE)[0]
+    first_t, first_version = episodes(obs, LATE)[0][:2]
     weighted = next((e for e in episodes(obs, LATE) if e[1] > 0), None)
     PHASES["late"] = {"current": current, "first_version": first_version, "launched": late.started}
     measured("late actor: launch -> liveliness seen on A", f"{t_alive - late.started:.1f} s")
