@@ -41,7 +41,7 @@ def _cfgs():
         "env": {"env": ENV},
         "replay": {"min_size_to_sample": 100, "samples_per_insert": 20.0},
         "learner": {"hidden": 64, "publish_every": 5, "target_update_every": 5, "replay_wait_s": 120.0},
-        "actor": {"envs_per_actor": 2, "max_held_episodes": 5, "stats_every_s": 0.2},
+        "actor": {"actor_id": 0, "envs_per_actor": 2, "max_held_episodes": 5, "stats_every_s": 0.2},
     }
     return resolve(["run", "env", "zenoh", "actor", "replay", "learner"], None, toml)
 
