@@ -106,11 +106,7 @@ def check_weights(
         raise _err("obs_mean", "mismatch", f"normaliser sizes {w.obs_mean.shape}, {w.goal_mean.shape}")
     if not math.isclose(w.max_action, spec.max_action, rel_tol=1e-6):
         raise _err("max_action", "mismatch", f"{w.max_action:g} where the environment's is {spec.max_action:g}")
-    now_s = time.time() if now_s is None else now_s
-    started = incarnation_started_s(w.incarnation)
-    if started > now_s + MAX_INCARNATION_LEAD_S:
-        raise _err("incarnation", "ahead", f"{w.incarnation} says its learner starts {started - now_s:.0f} s from now "
-                   f"(at most {MAX_INCARNATION_LEAD_S:g} s of clock difference are believed)")
+    check_incarnation(w.incarnation, now_s)
     if latest_version is not None and w.incarnation == latest_incarnation and (
         w.policy_version > latest_version + MAX_VERSION_JUMP
     ):
@@ -135,6 +131,16 @@ def check_batches(b: Batches, spec: EnvSpec, batch_size: int, n_batches: int, ma
     for name in ("obs", "goal", "next_obs", "rewards"):
         _within(getattr(b, name), max_abs_value, name, "max_abs_value")
     _within(b.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
+
+
+def check_incarnation(incarnation: int, now_s: float | None = None) -> None:
+    """A learner incarnation must not say its learner starts more than MAX_INCARNATION_LEAD_S after `now_s`
+    (default: this clock): a far-future one would hide every later learner for good. Raises MessageError."""
+    now_s = time.time() if now_s is None else now_s
+    started = incarnation_started_s(incarnation)
+    if started > now_s + MAX_INCARNATION_LEAD_S:
+        raise _err("incarnation", "ahead", f"{incarnation} says its learner starts {started - now_s:.0f} s from now "
+                   f"(at most {MAX_INCARNATION_LEAD_S:g} s of clock difference are believed)")
 
 
 def reported_version(values: dict, known: int | None = None) -> int:

@@ -33,7 +33,7 @@ from common.messages import (
 )
 from common.rejections import guarded
 from common.transport import via_shared_memory
-from common.validation import reported_version
+from common.validation import check_incarnation, reported_version
 from replay_server.service import ReplayService
 
 SAMPLE_WAIT_S = 0.5  # longest a query waits for the rate limiter before a 'wait' reply; learner get timeouts exceed it
@@ -98,6 +98,7 @@ class ReplayServer:
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
         incarnation, version = Weights.peek_order(sample.payload.to_bytes())
+        check_incarnation(incarnation)  # a far-future incarnation would take over the lag reference for good
         if self.service.note_learner_incarnation(incarnation):
             self.service.note_learner_version(version)  # a new learner (restarted): its versions count afresh
         else:

@@ -117,6 +117,11 @@ EXPECT = {
         "batch_request.batch_size.type": 1, "control.msgpack": 1, "control.reason.type": 1,
         "learner_stats.policy_version.range": 1, "learner_stats.policy_version.ahead": 1,
         "learner_stats.values.type": 1,
+        # the replay server reads only the weights' header (their incarnation and version, its policy-lag
+        # reference): the buggy learner's version 2**62, its jump of 10**6, its far-future incarnation and its
+        # non-msgpack message; the layers are the actors' to check
+        "weights.policy_version.range": 1, "weights.policy_version.ahead": 1, "weights.incarnation.ahead": 1,
+        "weights.msgpack": 1,
     },
     "actor/0": {
         "weights.policy_version.range": 1, "weights.obs_std.range": 1, "weights.layers.mismatch": 1,
