@@ -180,7 +180,10 @@ def test_kill9_replay_server_is_restored_from_its_snapshot(tmp_path):
         wait_until(lambda: "[learner] a replay server is alive again after" in t.log("learner"), timeout=30,
                    what="the learner's line that the replay server is back")
         assert "[learner] waiting for a replay server" in t.log("learner") and "the replay server is gone" in t.log("learner")
-        assert "[actor 0] no replay server alive" in t.log("actor0") and "[actor 0] a replay server is alive after" in t.log("actor0")
+        assert "[actor 0] no replay server alive" in t.log("actor0")
+        # the actor says so when its loop next looks (it may still be finishing a round when the learner resumes)
+        wait_until(lambda: "[actor 0] a replay server is alive after" in t.log("actor0"), timeout=60,
+                   what="the actor's line that a replay server is back")
         assert t.wait(timeout=300) == 0, t.out()[-3000:]
         last = final_row(t.run_dir)
         assert last["restarts"] == 1 and last["env_steps"] >= 5000
