@@ -16,3 +16,13 @@ def zenoh_pair():
         hub = stack.enter_context(open_session(ZenohConfig(mode="peer", listen=[ep])))
         other = stack.enter_context(open_session(ZenohConfig(mode="peer", connect=[ep])))
         yield hub, other, ep
+
+
+@pytest.fixture(scope="module")
+def fetch():
+    """(EnvSpec, reward function) of FetchReach-v4, built once per test module."""
+    from common.envs import env_spec, make_env, reward_fn
+
+    env = make_env("FetchReach-v4")
+    yield env_spec(env), reward_fn(env)
+    env.close()

@@ -8,11 +8,8 @@ import contextlib
 import hashlib
 import threading
 
-import pytest
-
 from actors.actor import ActorProcess
 from common.config import ZenohConfig, resolve
-from common.envs import env_spec, make_env, reward_fn
 from common.messages import Episodes, key_episodes
 from common.transport import free_tcp_port, open_session
 from replay_server.server import ReplayServer
@@ -21,13 +18,6 @@ from tests.conftest import wait_until
 
 RUN = "ack"
 ENV = "FetchReach-v4"
-
-
-@pytest.fixture(scope="module")
-def fetch():
-    env = make_env(ENV)
-    yield env_spec(env), reward_fn(env)
-    env.close()
 
 
 class FrontEnd:

@@ -11,11 +11,9 @@ import contextlib
 import threading
 
 import numpy as np
-import pytest
 
 from actors.actor import ActorProcess
 from common.config import ZenohConfig, resolve
-from common.envs import env_spec, make_env, reward_fn
 from common.messages import Stats, key_stats
 from common.transport import free_tcp_port, open_session
 from learner.batch_source import ZenohBatchSource
@@ -26,13 +24,6 @@ from tests.conftest import wait_until
 
 RUN = "wait"
 ENV = "FetchReach-v4"
-
-
-@pytest.fixture(scope="module")
-def fetch():
-    env = make_env(ENV)
-    yield env_spec(env), reward_fn(env)
-    env.close()
 
 
 def _cfgs():

@@ -12,11 +12,8 @@ from __future__ import annotations
 import threading
 import time
 
-import pytest
-
 from actors.actor import AUTO_ACTOR_ID_MIN, ActorProcess
 from common.config import resolve
-from common.envs import env_spec, make_env, reward_fn
 from common.messages import Episodes, key_alive, key_alive_all, key_episodes, key_weights
 from learner.batch_source import InProcessBatchSource
 from learner.learner import Learner
@@ -26,13 +23,6 @@ from tests.conftest import wait_until
 
 RUN = "wtest"
 ENV = "FetchReach-v4"
-
-
-@pytest.fixture(scope="module")
-def fetch():
-    env = make_env(ENV)
-    yield env_spec(env), reward_fn(env)
-    env.close()
 
 
 def _cfgs(**actor):
