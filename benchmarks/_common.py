@@ -500,6 +500,7 @@ def classic_loop(
 
     cfgs = default_cfgs(env_id, seed)
     cfgs["run"].eval_episodes = eval_episodes
+    cfgs["run"].eval_process = False  # one process: its evaluations run in between, timed apart (eval_s)
     spec, rfn = env_spec_and_reward(env_id)
     rcfg, lcfg = cfgs["replay"], cfgs["learner"]
     service = ReplayService(spec, rcfg, rfn, seed=seed)

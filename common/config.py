@@ -41,6 +41,11 @@ class RunConfig:
     total_env_steps: int = _f(5000, "Training budget in env steps (transitions inserted into replay).")
     eval_every: int = _f(1000, "Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = _f(10, "Episodes per evaluation.")
+    eval_process: bool = _f(
+        True,
+        "Run the learner's evaluations in a child process (off: in a thread of the learner, which then shares its GIL "
+        "and core with the updates).",
+    )
     actors: int = _f(1, "Number of actor processes (`coop train`; on 2 cores one actor is fastest).")
     two_process: bool = _f(False, "Local two-process test mode: replay server + learner in one process, one actor.")
     log_every_s: float = _f(5.0, "Seconds between progress lines and metrics rows without evaluation.")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from pathlib import Path
 
 from common.config import to_toml
@@ -109,8 +110,10 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
             status_fn = None
         learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
         try:
+            launched = cfgs["run"].launch_time
+            ready = f" ready_s={time.time() - launched:.2f}" if launched > 0 else ""  # start-up, from the launch
             _say(f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir} "
-                 f"incarnation={learner.incarnation}")
+                 f"incarnation={learner.incarnation}{ready}")
             learner.run()
         finally:
             source.close()

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from common.config import LearnerConfig
+from learner.adam import make_adam
 from learner.networks import Actor, Critic, resolve_precision
 
 
@@ -86,9 +87,10 @@ class DDPG:
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
-        # fused Adam: one kernel per step instead of a Python loop over parameters (about 10% of an update on CPU).
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        # fused Adam: one kernel per step instead of a Python loop over parameters (about 10% of an update on CPU),
+        # called without torch.optim, whose first call imports torch._dynamo (1.7 s of start-up): learner/adam.py.
+        self.actor_opt = make_adam(self.actor.parameters(), cfg.lr_actor, device)
+        self.critic_opt = make_adam(self.critic.parameters(), cfg.lr_critic, device)
         # The TD target's clip follows the reward range: [-1/(1-gamma), 0] for the sparse rewards.
         self.clip_return = (reward_range[0] / (1.0 - cfg.gamma), reward_range[1] / (1.0 - cfg.gamma))
 

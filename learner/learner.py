@@ -9,7 +9,7 @@ Call loop::
         one DDPG update
         every target_update_every updates: average the target networks
         every publish_every updates: publish Weights (actor + normaliser statistics, policy_version += 1)
-        every eval_every env steps: evaluate a snapshot of the policy in a background thread
+        every eval_every env steps: evaluate a snapshot of the policy (in a child process: learner/eval_worker.py)
         every checkpoint_every updates or checkpoint_every_s seconds: checkpoint (atomic; learner/checkpoints.py)
         no replay server alive: say so (at once, every 10 s, and when one is back; `waiting_for` in the stats);
             none for replay_wait_s: checkpoint, exit with an error
@@ -128,12 +128,28 @@ class _EvalJob:
 
 
 class Evaluator:
-    """Runs deterministic evaluation episodes on a policy snapshot in a background thread."""
+    """Runs deterministic evaluation episodes on policy snapshots, in order, without holding up training.
 
-    def __init__(self, env_id: str, env_options: dict, episodes: int, seed: int) -> None:
+    With `in_child` (the default, RunConfig.eval_process) the episodes run in a child process (learner/eval_worker.py)
+    and a thread here only waits on its pipe, so evaluation takes neither the learner's GIL nor its core; up to
+    `backlog` snapshots wait their turn (further ones are skipped and counted in `skipped`). Without it, or if the
+    child fails, the thread runs the episodes itself (the failure is printed once; no evaluation is lost)."""
+
+    def __init__(self, env_id: str, env_options: dict, episodes: int, seed: int, in_child: bool = False,
+                 backlog: int = 4, say=print) -> None:
         self.env_id, self.env_options, self.episodes, self.seed = env_id, env_options, episodes, seed
         self._env = None
-        self._jobs: queue.Queue = queue.Queue(maxsize=1)
+        self._say = say
+        self.skipped = 0
+        self.worker = None
+        if in_child:
+            from learner.eval_worker import EvalWorker
+
+            try:
+                self.worker = EvalWorker(env_id, env_options, episodes)
+            except OSError as e:
+                self._say(f"[learner] cannot start the evaluation process ({e}): evaluating in a thread")
+        self._jobs: queue.Queue = queue.Queue(maxsize=backlog if self.worker is not None else 1)
         self.results: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._loop, name="evaluator", daemon=True)
         self._thread.start()
@@ -144,6 +160,15 @@ class Evaluator:
         return self._env
 
     def evaluate_now(self, weights: Weights, seed: int) -> EvalResult:
+        if self.worker is not None:
+            from learner.eval_worker import EvalWorkerError
+
+            try:
+                return self.worker.run(weights, seed)
+            except EvalWorkerError as e:
+                self._say(f"[learner] {e}: evaluating in the learner's own thread from now on")
+                worker, self.worker = self.worker, None
+                worker.close(timeout=2.0)
         return run_episodes(self._ensure_env(), NumpyPolicy(weights), self.episodes, seed=seed)
 
     def submit(self, job: _EvalJob) -> bool:
@@ -151,7 +176,8 @@ class Evaluator:
             self._jobs.put_nowait(job)
             return True
         except queue.Full:
-            return False  # the previous evaluation is still running: skip this one
+            self.skipped += 1  # the earlier evaluations are still running: skip this one
+            return False
 
     def busy(self) -> bool:
         return self._jobs.unfinished_tasks > 0
@@ -178,6 +204,8 @@ class Evaluator:
         except queue.Full:
             pass
         self._thread.join(timeout=timeout)
+        if self.worker is not None:
+            self.worker.close(timeout=timeout)
         if self._env is not None and not self._thread.is_alive():  # never close an env an evaluation still steps
             self._env.close()
 
@@ -308,7 +336,8 @@ class Learner:
         self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
         self.actors = ActorsAlive(session, run_id, self.rejections)
         self.replay = ReplayWatch(session, run_id) if replay_status_fn is None else None
-        self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes, self.run_cfg.seed + 10_000)
+        self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes,
+                                   self.run_cfg.seed + 10_000, in_child=self.run_cfg.eval_process, say=self._say)
         self.metrics = MetricsWriter(self.run_dir)
 
     # ------------------------------------------------------------------ weights

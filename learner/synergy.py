@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from common.config import SYNERGY_REWARDS, ConfigError
+from learner.adam import make_adam
 from learner.forward_models import DELTA_EPS, IN_EPS, ForwardModel, load_estimators, model_layout
 
 REWARDS = SYNERGY_REWARDS  # "joint", "true-next"
@@ -169,8 +170,8 @@ class SynergyReward:
         if self.f_joint is not None:
             if not torch.equal(self.f_joint.target_index.cpu(), f_a.target_index.cpu()):
                 raise ValueError("synergy: f_joint must predict the same object-state entries as f_A and f_B")
-            # fused Adam, as the DDPG optimisers: one kernel per step (on CPU too)
-            self.opt = torch.optim.Adam(self.f_joint.net.parameters(), lr=lr, fused=True)
+            # fused Adam, as the DDPG optimisers: one kernel per step (on CPU too), without torch.optim's import
+            self.opt = make_adam(self.f_joint.net.parameters(), lr, self.device)
             self.in_moments = RunningMoments(self.f_joint.in_dim, self.device)
             self.delta_moments = RunningMoments(self.f_joint.out_dim, self.device)
         self.scale_avg, self.scale_weight = 0.0, 0.0
