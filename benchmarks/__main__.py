@@ -83,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         help="Also measure over mutual TLS, side by side with plain TCP (benchmarks with a tls mode: replay_ingest, "
         "weights_broadcast; needs openssl for the test CA).",
     )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=None,
+        help="Seeds to run, for benchmarks that take several (time_to_success: default 1 2 3).",
+    )
     args = parser.parse_args(argv)
     if args.list:
         found, errors = discover()
@@ -102,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         if "tls" not in inspect.signature(module.run).parameters:
             parser.error(f"{args.name} has no --tls mode")
         kwargs["tls"] = True
+    if args.seeds:
+        if "seeds" not in inspect.signature(module.run).parameters:
+            parser.error(f"{args.name} takes no --seeds")
+        kwargs["seeds"] = args.seeds
     result = module.run(**kwargs)
     record = result_record(module.NAME, result)
     sys.stderr.flush()

@@ -6,6 +6,7 @@ Heavy modules (numpy aside) are imported inside the functions, so `python -m ben
 
 from __future__ import annotations
 
+import json
 import math
 import multiprocessing as mp
 import os
@@ -363,6 +364,9 @@ class TrainRun:
     # Seconds from the launcher's start to the learner's start, where metrics.csv's wall_time_s counts from (the
     # replay server and the actors may already be running, and acting, before then).
     learner_start_s: float = float("nan")
+    # Seconds from this process starting the `coop train` command to its launch time (RunConfig.launch_time, where
+    # metrics.csv's wall_time_s counts from): the interpreter's start and the CLI's imports, which the rows leave out.
+    launch_offset_s: float = float("nan")
 
     @property
     def final(self) -> dict:
@@ -383,7 +387,7 @@ def run_coop_train(flags: list[str], timeout_s: float, bench: str, keep_dir: boo
     say(bench, "running: coop train " + " ".join(flags))
     lines: list[str] = []
     learner_start = [float("nan")]
-    t0 = time.monotonic()
+    t0, t0_unix = time.monotonic(), time.time()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
     def read() -> None:
@@ -409,13 +413,21 @@ def run_coop_train(flags: list[str], timeout_s: float, bench: str, keep_dir: boo
     wall = time.monotonic() - t0
     reader.join(timeout=10.0)
     rows = read_metrics(run_dir / "metrics.csv") if (run_dir / "metrics.csv").exists() else []
+    offset = float("nan")
+    try:
+        import tomllib
+
+        launched = float(tomllib.loads((run_dir / "config.toml").read_text()).get("run", {}).get("launch_time", 0.0))
+        offset = launched - t0_unix if launched > 0 else offset
+    except (OSError, ValueError):
+        pass
     if rc != 0:
         say(bench, f"coop train exited with {rc}; last lines:\n" + "\n".join(lines[-15:]))
     if not keep_dir:
         import shutil
 
         shutil.rmtree(run_dir, ignore_errors=True)
-    return TrainRun(rc, wall, rows, run_dir, "\n".join(lines), learner_start[0])
+    return TrainRun(rc, wall, rows, run_dir, "\n".join(lines), learner_start[0], offset)
 
 
 def steady_rates(rows: list[dict], rcfg=None, batch_size: int = 256) -> tuple[float, float, float]:
@@ -457,6 +469,29 @@ def time_to_threshold(rows: list[dict], threshold: float) -> tuple[float, float]
 
 
 # ------------------------------------------------------------------------------------------------------ classic loop
+def classic_loop_process(env_id: str, total_env_steps: int, bench: str, seed: int, eval_every: int,
+                         eval_episodes: int, stop_at_success: float | None, timeout_s: float = 900.0) -> dict:
+    """`classic_loop` as a user would run it: a fresh `python` process (benchmarks/_classic_child.py), timed from
+    this process starting it, so that its interpreter start, imports, environment and session count as
+    `coop train`'s do. Returns the child's JSON: {"startup_s", "train_s", "eval_s", "env_steps", "updates",
+    "evals": [[env_steps, train_s, success], ...]}; startup_s is from the start of the command to its first step."""
+    env = dict(os.environ)
+    for var in THREAD_VARS:
+        env.setdefault(var, "1")
+    argv = [sys.executable, "-m", "benchmarks._classic_child", "--env", env_id, "--steps", str(total_env_steps),
+            "--seed", str(seed), "--eval-every", str(eval_every), "--eval-episodes", str(eval_episodes),
+            "--started", repr(time.time())]
+    if stop_at_success is not None:
+        argv += ["--stop-at-success", str(stop_at_success)]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, env=env)
+    lines = out.stdout.strip().splitlines()
+    for line in lines[:-1]:
+        print(line, flush=True)  # the child's own progress lines ("[bench] classic loop: ...")
+    if out.returncode != 0:
+        raise RuntimeError(f"classic loop process exited with {out.returncode}:\n{out.stderr[-2000:]}")
+    return json.loads(lines[-1])
+
+
 @dataclass
 class ClassicResult:
     env_steps: int
@@ -464,6 +499,7 @@ class ClassicResult:
     train_s: float  # acting + learning, evaluations excluded
     eval_s: float
     evals: list[tuple[int, float, float]] = field(default_factory=list)  # (env_steps, train_s, success)
+    started_unix: float = float("nan")  # time.time() when acting began (imports, env, session, first weights before)
 
     @property
     def env_steps_per_s(self) -> float:
@@ -515,6 +551,7 @@ def classic_loop(
             learner.publish_weights()
             wait_for(lambda: actor.weights.latest is not None, 10.0, "the first weights on the local session")
             train_s = eval_s = 0.0
+            started_unix = time.time()
             evals: list[tuple[int, float, float]] = []
             next_eval = eval_every if eval_every > 0 else None
             while service.inserted < total_env_steps:
@@ -544,7 +581,7 @@ def classic_loop(
                     next_eval = (service.inserted // eval_every + 1) * eval_every
                     if stop_at_success is not None and res.success_rate >= stop_at_success - 1e-9:
                         break
-            return ClassicResult(service.inserted, learner.updates, train_s, eval_s, evals)
+            return ClassicResult(service.inserted, learner.updates, train_s, eval_s, evals, started_unix)
         finally:
             actor.close()
             learner.close()

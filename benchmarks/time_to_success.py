@@ -1,12 +1,16 @@
-"""Wall-clock time and env steps until evaluation success reaches a threshold.
+"""Wall-clock time and env steps until evaluation success reaches a threshold, over several seeds.
 
-Value: `coop train --env FetchReach-v4` with the defaults (one actor, 4 environments; eval every 500 env steps, 20
-episodes): seconds from the launch
-to the first metrics row with eval_success >= 0.95: its wall_time_s, which counts from the launch and is stamped
-when the evaluated policy snapshot was taken.
-Baseline: the single-process classic loop (`benchmarks._common.classic_loop`, as in end_to_end) on FetchReach with the
-same evaluation schedule, stopped at its first evaluation >= 0.95; its acting + learning time (the evaluations, which
-the distributed learner runs in a background thread, are left out, which favours the baseline).
+Value: `coop train --env FetchReach-v4 --seed S` with the defaults (one actor, 4 environments; eval every 500 env
+steps, 20 episodes): seconds from starting the command to the first evaluation with success >= 0.95 (metrics.csv
+stamps an evaluation with its snapshot's time; the interpreter's start before the launch time is added).
+Baseline: the single-process classic loop (`benchmarks._common.classic_loop`, as in end_to_end) with the same seed and
+evaluation schedule, run as its own command (`benchmarks/_classic_child.py`) and timed the same way: from starting
+the command to the snapshot that first reached 0.95, its evaluations left out (they pause its training; the
+distributed learner evaluates in a child process while it trains). Also reported: the ratio to the loop's acting +
+learning time alone (its start-up left out too, as this benchmark measured it before), which favours the baseline.
+Seeds 1, 2, 3 by default (`--seeds`), run alternately (distributed, classic, next seed); value and baseline are the
+medians, so one seed's lucky or late take-off does not decide. FetchReach's 95% comes at 1,500-4,000 env steps
+depending on the seed, far more than the distributed run's start-up changes, which is why one seed could not.
 Full mode adds FetchPush-v4 with the recipe in deploy/fetch_push.toml (2 actors, batch 512) to 0.5 and 0.9 (eval every
 10k steps, 20 episodes; about 40 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
 COOP_BENCH_PUSH_RUN_DIR=DIR the FetchPush numbers are read from an existing run's DIR/metrics.csv instead.
@@ -20,8 +24,9 @@ from pathlib import Path
 from benchmarks._common import (
     FETCH_PUSH,
     FETCH_REACH,
-    classic_loop,
+    classic_loop_process,
     load_note,
+    median,
     ratio,
     run_coop_train,
     say,
@@ -30,21 +35,25 @@ from benchmarks._common import (
 
 NAME = "time_to_success"
 DESCRIPTION = (
-    "wall time / env steps to FetchReach 95% (coop train, defaults) vs the single-process loop; FetchPush 50/90%"
+    "wall time / env steps to FetchReach 95% (coop train, defaults) vs the single-process loop, median of 3 seeds; "
+    "FetchPush 50/90%"
 )
 REACH_THRESHOLD = 0.95
 REACH_BUDGET = 5000
 REACH_EVAL_EVERY = 500
+REACH_SEEDS = (1, 2, 3)
 PUSH_RECIPE = Path(__file__).resolve().parents[1] / "deploy" / "fetch_push.toml"
 PUSH_BUDGET = 800_000
 PUSH_EVAL_EVERY = 10_000
 EVAL_EPISODES = 20
 
 
-def reach_distributed() -> dict:
+def reach_distributed(seed: int) -> dict:
     flags = [
         "--env",
         FETCH_REACH,
+        "--seed",
+        str(seed),
         "--total-env-steps",
         str(REACH_BUDGET),
         "--eval-every",
@@ -58,46 +67,55 @@ def reach_distributed() -> dict:
     if tr.rc != 0 or not tr.rows:
         raise RuntimeError(f"coop train on {FETCH_REACH} failed (exit {tr.rc})")
     wall, steps = time_to_threshold(tr.rows, REACH_THRESHOLD)
-    offset = 0.0  # metrics.csv's wall_time_s counts from the launch (RunConfig.launch_time)
+    offset = tr.launch_offset_s if tr.launch_offset_s == tr.launch_offset_s else 0.0  # NaN: not known
     evals = [
         (int(r["env_steps"]), round(r["wall_time_s"], 1), r["eval_success"])
         for r in tr.rows
         if r.get("eval_success") is not None
     ]
-    say(NAME, f"coop train (defaults), {FETCH_REACH}: evaluations (env_steps, wall_s, success) {evals}")
+    say(NAME, f"seed {seed}: coop train (defaults): evaluations (env_steps, wall_s from launch, success) {evals}")
     say(
         NAME,
-        f"coop train (defaults), {FETCH_REACH}: {REACH_THRESHOLD:.0%} at {offset + wall:.1f} s from the launch "
-        f"(the learner printed its first line {tr.learner_start_s:.1f} s in), {steps:.0f} env steps; "
-        f"the whole {REACH_BUDGET}-step run took {tr.wall_s:.1f} s",
+        f"seed {seed}: coop train (defaults): {REACH_THRESHOLD:.0%} at {offset + wall:.1f} s from the command's start "
+        f"({offset:.2f} s of it before the launch time; the learner's first line {tr.learner_start_s:.1f} s in), "
+        f"{steps:.0f} env steps; the whole {REACH_BUDGET}-step run took {tr.wall_s:.1f} s",
     )
-    return {
-        "wall_s": offset + wall,
-        "learner_clock_s": wall,
-        "learner_start_s": offset,
-        "env_steps": steps,
-        "launcher_wall_s": tr.wall_s,
-        "final_success": tr.final.get("eval_success"),
-    }
+    return {"wall_s": offset + wall, "env_steps": steps, "launch_offset_s": offset, "learner_start_s": tr.learner_start_s,
+            "launcher_wall_s": tr.wall_s, "final_success": tr.final.get("eval_success")}
 
 
-def reach_classic() -> dict:
-    res = classic_loop(
-        FETCH_REACH,
-        REACH_BUDGET,
-        NAME,
-        eval_every=REACH_EVAL_EVERY,
-        eval_episodes=EVAL_EPISODES,
-        stop_at_success=REACH_THRESHOLD,
-    )
-    hit = [(steps, t) for steps, t, s in res.evals if s >= REACH_THRESHOLD - 1e-9]
-    steps, wall = hit[0] if hit else (float("nan"), float("nan"))
+def reach_classic(seed: int) -> dict:
+    res = classic_loop_process(FETCH_REACH, REACH_BUDGET, NAME, seed, REACH_EVAL_EVERY, EVAL_EPISODES, REACH_THRESHOLD)
+    hit = [(steps, t) for steps, t, ok in res["evals"] if ok >= REACH_THRESHOLD - 1e-9]
+    steps, train = hit[0] if hit else (float("nan"), float("nan"))
     say(
         NAME,
-        f"single-process loop, {FETCH_REACH}: {REACH_THRESHOLD:.0%} at {wall:.1f} s of acting + learning, "
-        f"{steps} env steps ({res.eval_s:.1f} s of evaluation besides)",
+        f"seed {seed}: single-process loop: {REACH_THRESHOLD:.0%} at {res['startup_s'] + train:.1f} s from the "
+        f"command's start ({res['startup_s']:.2f} s start-up + {train:.1f} s of acting + learning), {steps} env "
+        f"steps ({res['eval_s']:.1f} s of evaluation besides)",
     )
-    return {"wall_s": wall, "env_steps": steps, "eval_s": res.eval_s}
+    return {"wall_s": res["startup_s"] + train, "train_s": train, "startup_s": res["startup_s"], "env_steps": steps,
+            "eval_s": res["eval_s"]}
+
+
+def reach(seeds: tuple[int, ...]) -> dict:
+    per_seed = []
+    for seed in seeds:
+        d, c = reach_distributed(seed), reach_classic(seed)
+        per_seed.append({"seed": seed, "distributed": d, "classic": c, "ratio": ratio(d["wall_s"], c["wall_s"])})
+    med = {k: median([p[side][key] for p in per_seed]) for k, (side, key) in {
+        "dist_wall_s": ("distributed", "wall_s"), "dist_env_steps": ("distributed", "env_steps"),
+        "classic_wall_s": ("classic", "wall_s"), "classic_train_s": ("classic", "train_s"),
+        "classic_env_steps": ("classic", "env_steps"), "dist_launch_offset_s": ("distributed", "launch_offset_s"),
+        "classic_startup_s": ("classic", "startup_s")}.items()}
+    say(NAME, "per seed (distributed s / classic s from the command's start, ratio): " + ", ".join(
+        f"{p['seed']}: {p['distributed']['wall_s']:.1f}/{p['classic']['wall_s']:.1f} = {p['ratio']:.2f}" for p in per_seed))
+    say(NAME, f"median of {len(seeds)} seeds: coop train {med['dist_wall_s']:.1f} s ({med['dist_env_steps']:.0f} env "
+              f"steps), single-process loop {med['classic_wall_s']:.1f} s from its start ({med['classic_env_steps']:.0f} "
+              f"env steps; {med['classic_train_s']:.1f} s of acting + learning alone): ratio "
+              f"{ratio(med['dist_wall_s'], med['classic_wall_s']):.2f} (to acting + learning alone "
+              f"{ratio(med['dist_wall_s'], med['classic_train_s']):.2f})")
+    return {"per_seed": per_seed, **med}
 
 
 def push(rows_from: str | None) -> dict:
@@ -139,21 +157,24 @@ def push(rows_from: str | None) -> dict:
     return out
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, seeds: list[int] | None = None) -> dict:
     say(NAME, load_note())
-    dist = reach_distributed()
-    base = reach_classic()
+    seeds_t = tuple(seeds) if seeds else REACH_SEEDS
+    r = reach(seeds_t)
     out = {
-        "value": dist["wall_s"],
-        "baseline": base["wall_s"],
-        "ratio": ratio(dist["wall_s"], base["wall_s"]),
-        "unit": f"s to {FETCH_REACH} eval success >= {REACH_THRESHOLD}",
-        "env_steps": dist["env_steps"],
-        "baseline_env_steps": base["env_steps"],
-        "baseline_eval_s": base["eval_s"],
-        "learner_clock_s": dist["learner_clock_s"],
-        "learner_start_s": dist["learner_start_s"],
-        "launcher_wall_s": dist["launcher_wall_s"],
+        "value": r["dist_wall_s"],
+        "baseline": r["classic_wall_s"],
+        "ratio": ratio(r["dist_wall_s"], r["classic_wall_s"]),
+        "unit": f"s from the command's start to {FETCH_REACH} eval success >= {REACH_THRESHOLD}, median of "
+                f"{len(seeds_t)} seeds",
+        "ratio_to_acting_and_learning": ratio(r["dist_wall_s"], r["classic_train_s"]),
+        "seeds": list(seeds_t),
+        "env_steps": r["dist_env_steps"],
+        "baseline_env_steps": r["classic_env_steps"],
+        "baseline_train_s": r["classic_train_s"],
+        "baseline_startup_s": r["classic_startup_s"],
+        "launch_offset_s": r["dist_launch_offset_s"],
+        "per_seed": r["per_seed"],
         "eval_every": REACH_EVAL_EVERY,
         "eval_episodes": EVAL_EPISODES,
         "load": load_note(),

@@ -11,12 +11,15 @@ Protocol over the child's stdin / stdout: frames of a 4-byte big-endian length a
     parent -> child, then:    {"seed": int, "weights": Weights.encode()}       (one evaluation each)
     child -> parent:          {"ready": true} once, then per request {"episodes", "successes", "mean_return",
                               "flag_counts"} or {"error": text}
-The child exits at end of input (the learner closed it, or died: its pipe closes with it) and never outlives it.
+The child exits at end of input (the learner closed it, or died: its pipe closes with it) and never outlives it; it
+ignores SIGINT / SIGTERM / SIGHUP (sent to the learner's whole process group when a run is stopped), so an evaluation
+in flight is not cut off mid-episode.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import struct
 import subprocess
 import sys
@@ -155,6 +158,11 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
 
 
 def main() -> int:
+    # The learner decides when evaluation stops: a Ctrl-C or the launcher's SIGTERM to the learner's process group
+    # would otherwise kill an evaluation mid-episode; the child ends with its input (the learner's exit closes it),
+    # and SIGKILL still ends it.
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
     # The protocol gets a private copy of stdout; fd 1 becomes stderr, so that whatever a simulator or library
     # prints cannot corrupt a frame.
     proto = os.fdopen(os.dup(1), "wb")

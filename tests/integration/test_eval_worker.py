@@ -115,3 +115,17 @@ def _drain(ev: Evaluator) -> list:
     while not ev.results.empty():
         out.append(ev.results.get())
     return out
+
+
+def test_the_child_outlives_sigterm_but_not_the_end_of_its_input(fetch):
+    """A stopped run signals the learner's whole process group: the evaluation in flight must still be answered."""
+    spec, _ = fetch
+    worker = EvalWorker(ENV, {}, 1)
+    try:
+        w = _weights(spec)
+        worker.run(w, seed=5)
+        os.kill(worker.proc.pid, signal.SIGTERM)
+        assert worker.run(w, seed=5).episodes == 1  # still serving
+    finally:
+        worker.close()
+    assert worker.proc.returncode == 0

@@ -79,3 +79,8 @@ def test_a_quick_run_prints_readable_lines_then_the_json_record_last():
     assert {"value", "baseline", "ratio", "unit"} <= set(rec)
     assert rec["value"] > 0 and rec["baseline"] > 0
     assert rec["ratio"] == pytest.approx(rec["value"] / rec["baseline"])
+
+
+def test_seeds_are_refused_by_a_benchmark_that_takes_none():
+    p = _bench("replay_sample", "--seeds", "1", "2", timeout=120)
+    assert p.returncode == 2 and "takes no --seeds" in p.stderr
