@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
         "--seeds", type=int, nargs="+", default=None,
         help="Seeds to run, for benchmarks that take several (time_to_success: default 1 2 3).",
     )
+    parser.add_argument("--env", default=None, help="Environment, for benchmarks that take one (time_to_success).")
+    parser.add_argument("--config", default=None, help="A recipe (coop train TOML), for benchmarks that take one.")
+    parser.add_argument("--baseline-config", default=None, help="The recipe to compare against, on the same seeds.")
     args = parser.parse_args(argv)
     if args.list:
         found, errors = discover()
@@ -110,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         if "seeds" not in inspect.signature(module.run).parameters:
             parser.error(f"{args.name} takes no --seeds")
         kwargs["seeds"] = args.seeds
+    for opt in ("env", "config", "baseline_config"):
+        if getattr(args, opt) is not None:
+            if opt not in inspect.signature(module.run).parameters:
+                parser.error(f"{args.name} takes no --{opt.replace('_', '-')}")
+            kwargs[opt] = getattr(args, opt)
     result = module.run(**kwargs)
     record = result_record(module.NAME, result)
     sys.stderr.flush()

@@ -14,6 +14,12 @@ depending on the seed, far more than the distributed run's start-up changes, whi
 Full mode adds FetchPush-v4 with the recipe in deploy/fetch_push.toml (2 actors, batch 512) to 0.5 and 0.9 (eval every
 10k steps, 20 episodes; about 40 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
 COOP_BENCH_PUSH_RUN_DIR=DIR the FetchPush numbers are read from an existing run's DIR/metrics.csv instead.
+
+The FetchPush protocol, for choosing a recipe (FetchPush's take-off varies from seed to seed, so one run cannot):
+    python -m benchmarks time_to_success --env FetchPush-v4 --seeds 1 2 3 [--config A.toml] [--baseline-config B.toml]
+runs recipe A (default deploy/fetch_push.toml) once per seed, alternating with recipe B on the same seed when given,
+and reports the median, min and max over seeds of minutes and env steps to 50% and 90% (value: A's median minutes to
+90%; baseline: B's). A seed that never reaches a threshold within the budget is counted as not reached.
 """
 
 from __future__ import annotations
@@ -157,9 +163,67 @@ def push(rows_from: str | None) -> dict:
     return out
 
 
-def run(quick: bool = False, seeds: list[int] | None = None) -> dict:
+def spread(xs: list[float]) -> dict:
+    """Median, min and max of the finite values, and how many of all were finite (a seed that never got there is
+    NaN: it counts against `reached`, not into the median)."""
+    ok = [x for x in xs if x == x and x not in (float("inf"), float("-inf"))]
+    return {"median": median(ok), "min": min(ok) if ok else float("nan"), "max": max(ok) if ok else float("nan"),
+            "reached": len(ok), "of": len(xs)}
+
+
+def push_seed(seed: int, recipe: Path, budget: int = PUSH_BUDGET) -> dict:
+    """One run of `recipe` on FetchPush-v4 with `seed`: seconds (from the command's start) and env steps to 50% and
+    90% evaluation success (NaN if not reached within `budget`)."""
+    flags = ["--config", str(recipe), "--env", FETCH_PUSH, "--seed", str(seed), "--total-env-steps", str(budget),
+             "--eval-every", str(PUSH_EVAL_EVERY), "--eval-episodes", str(EVAL_EPISODES), "--log-every-s", "30"]
+    tr = run_coop_train(flags, 4 * 3600.0, NAME)
+    offset = tr.launch_offset_s if tr.launch_offset_s == tr.launch_offset_s else 0.0
+    out = {"seed": seed, "recipe": str(recipe), "rc": tr.rc}
+    for thr in (0.5, 0.9):
+        wall, steps = time_to_threshold(tr.rows, thr)
+        out[f"wall_{int(thr * 100)}_s"], out[f"env_steps_{int(thr * 100)}"] = wall + offset, steps
+    say(NAME, f"{recipe.name} seed {seed}: 50% at {out['wall_50_s'] / 60:.1f} min / {out['env_steps_50']:.0f} env "
+              f"steps, 90% at {out['wall_90_s'] / 60:.1f} min / {out['env_steps_90']:.0f} env steps")
+    return out
+
+
+def summarize_push(runs: list[dict]) -> dict:
+    """The protocol's figures over seeds: spread of minutes and env steps to 50% and 90%."""
+    return {f"{what}_{thr}": spread([r[f"{key}_{thr}" + suffix] / div for r in runs])
+            for thr in (50, 90)
+            for what, key, suffix, div in (("minutes", "wall", "_s", 60.0), ("env_steps", "env_steps", "", 1.0))}
+
+
+def push_protocol(seeds: tuple[int, ...], recipe: Path, baseline_recipe: Path | None) -> dict:
+    """FetchPush-v4, once per seed with `recipe` (and with `baseline_recipe` alternately, same seeds): the median and
+    range of minutes and env steps to 50% and 90%. Value: the recipe's median minutes to 90%; baseline: the baseline
+    recipe's (none given: no baseline, ratio null)."""
+    runs, base = [], []
+    for seed in seeds:
+        runs.append(push_seed(seed, recipe))
+        if baseline_recipe is not None:
+            base.append(push_seed(seed, baseline_recipe))
+    s, b = summarize_push(runs), (summarize_push(base) if base else None)
+    say(NAME, f"{recipe.name}, seeds {list(seeds)}: 90% in {s['minutes_90']['median']:.1f} min median "
+              f"(range {s['minutes_90']['min']:.1f}-{s['minutes_90']['max']:.1f}, "
+              f"{s['minutes_90']['reached']}/{s['minutes_90']['of']} seeds reached it)")
+    value = s["minutes_90"]["median"]
+    baseline = b["minutes_90"]["median"] if b else float("nan")
+    return {"value": value, "baseline": baseline, "ratio": ratio(value, baseline) if b else None,
+            "unit": f"median minutes to {FETCH_PUSH} eval success >= 0.9 over seeds {list(seeds)}",
+            "recipe": str(recipe), "baseline_recipe": str(baseline_recipe) if baseline_recipe else None,
+            "summary": s, "baseline_summary": b, "runs": runs, "baseline_runs": base, "load": load_note()}
+
+
+def run(quick: bool = False, seeds: list[int] | None = None, env: str | None = None, config: str | None = None,
+        baseline_config: str | None = None) -> dict:
     say(NAME, load_note())
     seeds_t = tuple(seeds) if seeds else REACH_SEEDS
+    if env == FETCH_PUSH:  # the FetchPush protocol alone: --env FetchPush-v4 --seeds 1 2 3 [--config A --baseline-config B]
+        return push_protocol(seeds_t, Path(config) if config else PUSH_RECIPE,
+                             Path(baseline_config) if baseline_config else None)
+    if env not in (None, FETCH_REACH):
+        raise ValueError(f"time_to_success: --env {env!r}: {FETCH_REACH} (the default) or {FETCH_PUSH}")
     r = reach(seeds_t)
     out = {
         "value": r["dist_wall_s"],

@@ -84,3 +84,23 @@ def test_a_quick_run_prints_readable_lines_then_the_json_record_last():
 def test_seeds_are_refused_by_a_benchmark_that_takes_none():
     p = _bench("replay_sample", "--seeds", "1", "2", timeout=120)
     assert p.returncode == 2 and "takes no --seeds" in p.stderr
+
+
+def test_the_fetchpush_protocol_summary_takes_medians_and_counts_seeds_that_never_got_there():
+    from benchmarks.time_to_success import summarize_push
+
+    nan = float("nan")
+    runs = [
+        {"wall_50_s": 600.0, "env_steps_50": 300e3, "wall_90_s": 1200.0, "env_steps_90": 500e3},
+        {"wall_50_s": 900.0, "env_steps_50": 420e3, "wall_90_s": 1800.0, "env_steps_90": 650e3},
+        {"wall_50_s": 1500.0, "env_steps_50": 700e3, "wall_90_s": nan, "env_steps_90": nan},
+    ]
+    s = summarize_push(runs)
+    assert s["minutes_50"] == {"median": 15.0, "min": 10.0, "max": 25.0, "reached": 3, "of": 3}
+    assert s["minutes_90"]["median"] == pytest.approx(25.0) and s["minutes_90"]["reached"] == 2
+    assert s["env_steps_90"]["min"] == 500e3 and s["env_steps_90"]["max"] == 650e3
+
+
+def test_an_env_is_refused_by_a_benchmark_that_takes_none():
+    p = _bench("replay_sample", "--env", "FetchPush-v4", timeout=120)
+    assert p.returncode == 2 and "takes no --env" in p.stderr

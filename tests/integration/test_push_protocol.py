@@ -1,0 +1,14 @@
+"""time_to_success's FetchPush protocol runs the documented recipe as a user would (a real, short coop train)."""
+
+from __future__ import annotations
+
+import math
+
+from benchmarks.time_to_success import PUSH_RECIPE, push_seed
+
+
+def test_one_seed_of_the_recipe_runs_and_reports_thresholds_not_reached_as_nan():
+    out = push_seed(4, PUSH_RECIPE, budget=1500)
+    assert out["rc"] == 0 and out["seed"] == 4 and out["recipe"].endswith("fetch_push.toml")
+    # 1,500 env steps: no periodic evaluation (every 10k) and no learned push; the final row's evaluation counts
+    assert all(math.isnan(out[k]) or out[k] > 0 for k in ("wall_50_s", "env_steps_50", "wall_90_s", "env_steps_90"))
