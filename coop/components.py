@@ -80,11 +80,30 @@ def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
 
 def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool = False) -> None:
     """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly."""
+    worker = spec = None
+    if cfgs["run"].eval_process and not with_replay:
+        # First thing, before torch's import: the evaluation child builds its environment meanwhile, on another core,
+        # and reports the EnvSpec, so the learner builds no environment on its start-up path (learner/eval_worker.py).
+        from learner.eval_worker import EvalWorker
+
+        try:
+            worker = EvalWorker(cfgs["env"].env, cfgs["env"].env_options(), cfgs["run"].eval_episodes)
+        except OSError as e:
+            _say(f"[learner] cannot start the evaluation process ({e}): evaluating in a thread")
     from learner.batch_source import InProcessBatchSource, ZenohBatchSource
+    from learner.eval_worker import EvalWorkerError
     from learner.learner import Learner
 
-    spec, rfn, env = _spec_and_reward(cfgs)
-    env.close()
+    if worker is not None:
+        try:
+            spec = worker.spec()
+        except EvalWorkerError as e:
+            _say(f"[learner] {e}: evaluating in a thread")
+            worker.close(timeout=5.0)
+            worker = None
+    if spec is None:
+        spec, rfn, env = _spec_and_reward(cfgs)
+        env.close()
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / "config.toml").exists():
         write_run_config(cfgs, run_dir, run_id)
@@ -108,7 +127,14 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
                 max_abs_value=cfgs["replay"].max_abs_value,
             )
             status_fn = None
-        learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn)
+        try:
+            learner = Learner(cfgs, spec, source, session, run_id, run_dir, stop, replay_status_fn=status_fn,
+                              eval_worker=worker)
+        except BaseException:
+            source.close()
+            if worker is not None:
+                worker.close(timeout=5.0)
+            raise
         try:
             launched = cfgs["run"].launch_time
             ready = f" ready_s={time.time() - launched:.2f}" if launched > 0 else ""  # start-up, from the launch

@@ -3,13 +3,14 @@
 On a 2-core machine the learner's update loop holds one core; an evaluation in a thread of the same process (a
 MuJoCo env stepped from Python, a numpy policy) competes with it for the GIL: FetchReach with 20 evaluation episodes
 every 500 env steps cost the learner ~10% of its updates/s and, because a new evaluation is skipped while the last one
-runs, pushed evaluations later than their schedule. The child (`python -m learner.eval_worker`) is started when the
-learner starts, builds its environment while the learner warms up, and then runs one evaluation per request.
+runs, pushed evaluations later than their schedule. The child (`python -m learner.eval_worker`) is started first
+thing when the learner starts, builds its environment while the learner imports torch (and tells it the EnvSpec, so
+the learner builds no environment of its own), and then runs one evaluation per request.
 
 Protocol over the child's stdin / stdout: frames of a 4-byte big-endian length and a msgpack map.
     parent -> child, first:   {"env": id, "options": {...}, "episodes": n}
     parent -> child, then:    {"seed": int, "weights": Weights.encode()}       (one evaluation each)
-    child -> parent:          {"ready": true} once, then per request {"episodes", "successes", "mean_return",
+    child -> parent:          {"ready": true, "spec": EnvSpec's fields} once, then per request {"episodes", "successes", "mean_return",
                               "flag_counts"} or {"error": text}
 The child exits at end of input (the learner closed it, or died: its pipe closes with it) and never outlives it; it
 ignores SIGINT / SIGTERM / SIGHUP (sent to the learner's whole process group when a run is stopped), so an evaluation
@@ -77,6 +78,7 @@ class EvalWorker:
         )
         self._lock = threading.Lock()
         self._ready = False
+        self._spec: dict | None = None
         self.start_timeout_s = start_timeout_s
         write_frame(self.proc.stdin, {"env": env_id, "options": env_options, "episodes": int(episodes)})
 
@@ -91,15 +93,30 @@ class EvalWorker:
             raise EvalWorkerError(f"evaluation child: {got['error']}")
         return got
 
+    def _await_ready(self) -> None:
+        if not self._ready:
+            got = self._reply()  # {"ready": true, "spec": {...}}: the child built its environment
+            self._spec = got.get("spec")
+            self._ready = True
+
+    def spec(self):
+        """The environment's EnvSpec, as the child's environment reports it (waits for the child to be ready): the
+        learner takes it from here instead of building an environment of its own on its start-up path."""
+        from common.envs import EnvSpec
+
+        with self._lock:
+            self._await_ready()
+        if not self._spec:
+            raise EvalWorkerError("evaluation child: its environment reported no spec")
+        return EnvSpec(**self._spec)
+
     def run(self, weights, seed: int):
         """One evaluation of `weights` (common.messages.Weights) from episode seed `seed`: an EvalResult."""
         from common.evaluation import EvalResult
 
         with self._lock:
             try:
-                if not self._ready:
-                    self._reply()  # {"ready": true}: the child built its environment
-                    self._ready = True
+                self._await_ready()
                 write_frame(self.proc.stdin, {"seed": int(seed), "weights": weights.encode()})
             except (OSError, ValueError) as e:
                 raise EvalWorkerError(f"evaluation child: {e}") from e
@@ -139,7 +156,15 @@ def serve(inp: BinaryIO, out: BinaryIO) -> int:
     except Exception as e:  # noqa: BLE001 -- reported to the parent, which falls back to evaluating itself
         write_frame(out, {"error": f"cannot make {head.get('env')!r}: {type(e).__name__}: {e}"})
         return 1
-    write_frame(out, {"ready": True})
+    import dataclasses
+
+    from common.envs import env_spec
+
+    try:
+        spec = dataclasses.asdict(env_spec(env))
+    except ValueError:
+        spec = None  # no fixed horizon: the learner finds out on its own
+    write_frame(out, {"ready": True, "spec": spec})
     try:
         while (req := read_frame(inp)) is not None:
             try:

@@ -136,13 +136,13 @@ class Evaluator:
     child fails, the thread runs the episodes itself (the failure is printed once; no evaluation is lost)."""
 
     def __init__(self, env_id: str, env_options: dict, episodes: int, seed: int, in_child: bool = False,
-                 backlog: int = 4, say=print) -> None:
+                 backlog: int = 4, say=print, worker=None) -> None:
         self.env_id, self.env_options, self.episodes, self.seed = env_id, env_options, episodes, seed
         self._env = None
         self._say = say
         self.skipped = 0
-        self.worker = None
-        if in_child:
+        self.worker = worker  # an EvalWorker started earlier (coop.components.run_learner starts it first thing)
+        if in_child and self.worker is None:
             from learner.eval_worker import EvalWorker
 
             try:
@@ -260,6 +260,7 @@ class Learner:
         run_dir: Path,
         stop: threading.Event,
         replay_status_fn=None,
+        eval_worker=None,
     ) -> None:
         self.run_cfg, self.env_cfg, self.cfg = cfgs["run"], cfgs["env"], cfgs["learner"]
         self.spec = spec
@@ -337,7 +338,8 @@ class Learner:
         self.actors = ActorsAlive(session, run_id, self.rejections)
         self.replay = ReplayWatch(session, run_id) if replay_status_fn is None else None
         self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes,
-                                   self.run_cfg.seed + 10_000, in_child=self.run_cfg.eval_process, say=self._say)
+                                   self.run_cfg.seed + 10_000, in_child=self.run_cfg.eval_process, say=self._say,
+                                   worker=eval_worker)
         self.metrics = MetricsWriter(self.run_dir)
 
     # ------------------------------------------------------------------ weights

@@ -129,3 +129,13 @@ def test_the_child_outlives_sigterm_but_not_the_end_of_its_input(fetch):
     finally:
         worker.close()
     assert worker.proc.returncode == 0
+
+
+def test_the_child_reports_the_same_env_spec_the_learner_would_build(fetch):
+    spec, _ = fetch
+    worker = EvalWorker(ENV, {}, 1)
+    try:
+        assert worker.spec() == spec
+        assert worker.run(_weights(spec), seed=1).episodes == 1  # and evaluates after it
+    finally:
+        worker.close()
