@@ -58,6 +58,13 @@ class FusedAdam:
         for i in idx:
             self._started[i] = True
 
+    @property
+    def state(self) -> dict:
+        """torch.optim.Adam's `state`: parameter -> {"step", "exp_avg", "exp_avg_sq"}, the live tensors (writing into
+        them changes the optimiser), for the parameters that have taken a step."""
+        return {p: {"step": self.steps[i], "exp_avg": self.exp_avg[i], "exp_avg_sq": self.exp_avg_sq[i]}
+                for i, p in enumerate(self.params) if self._started[i]}
+
     # ------------------------------------------------------------------ torch.optim.Adam's state_dict layout
     def _group(self) -> dict:
         return {"lr": self.lr, "betas": self.betas, "eps": self.eps, "weight_decay": 0.0, "amsgrad": False,

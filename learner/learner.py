@@ -205,7 +205,9 @@ class Evaluator:
             pass
         self._thread.join(timeout=timeout)
         if self.worker is not None:
-            self.worker.close(timeout=timeout)
+            # No evaluation is in flight any more (the thread has finished or given up): a child still building its
+            # environment has nothing to lose, so it gets 2 s to see the end of its input, then SIGKILL.
+            self.worker.close(timeout=min(2.0, timeout))
         if self._env is not None and not self._thread.is_alive():  # never close an env an evaluation still steps
             self._env.close()
 

@@ -27,9 +27,11 @@ ENV = "FetchReach-v4"
 
 def _cfgs(**actor):
     toml = {
-        "run": {"total_env_steps": 10_000},
+        # no evaluation child and no rate limiter: these learners only publish weights, they never sample, and the
+        # actor must keep starting episodes (to pick up new weights) however long a learner takes to come back
+        "run": {"total_env_steps": 10_000, "eval_process": False},
         "env": {"env": ENV},
-        "replay": {"min_size_to_sample": 100},
+        "replay": {"min_size_to_sample": 100, "samples_per_insert": 0.0},
         "learner": {"hidden": 32},
         "actor": {"envs_per_actor": 1, **actor},
     }

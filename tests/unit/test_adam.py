@@ -84,3 +84,17 @@ def test_a_learner_update_never_imports_torch_dynamo():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_state_is_torch_adams_view_of_the_live_moments():
+    net = _net(4)
+    ours, theirs_net = FusedAdam(net.parameters(), lr=1e-3), _net(4)
+    theirs = torch.optim.Adam(theirs_net.parameters(), lr=1e-3, fused=True)
+    assert ours.state == {}
+    _train(net, ours, 3)
+    _train(theirs_net, theirs, 3)
+    for (p, s), (q, t) in zip(ours.state.items(), theirs.state.items(), strict=True):
+        assert torch.equal(p, q) and all(torch.equal(s[k], t[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    first = next(iter(net.parameters()))
+    ours.state[first]["exp_avg"].zero_()  # a view, not a copy
+    assert float(ours.exp_avg[0].abs().sum()) == 0.0
