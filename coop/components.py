@@ -84,12 +84,9 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
     if cfgs["run"].eval_process and not with_replay:
         # First thing, before torch's import: the evaluation child builds its environment meanwhile, on another core,
         # and reports the EnvSpec, so the learner builds no environment on its start-up path (learner/eval_worker.py).
-        from learner.eval_worker import EvalWorker
+        from learner.eval_worker import start_eval_worker
 
-        try:
-            worker = EvalWorker(cfgs["env"].env, cfgs["env"].env_options(), cfgs["run"].eval_episodes)
-        except OSError as e:
-            _say(f"[learner] cannot start the evaluation process ({e}): evaluating in a thread")
+        worker = start_eval_worker(cfgs["env"].env, cfgs["env"].env_options(), cfgs["run"].eval_episodes, _say)
     from learner.batch_source import InProcessBatchSource, ZenohBatchSource
     from learner.eval_worker import EvalWorkerError
     from learner.learner import Learner

@@ -68,7 +68,7 @@ class EvalWorker:
     """The parent's handle on one evaluation child. `run` is called from one thread at a time (the learner's
     evaluator thread); it blocks on the pipe, which releases the GIL."""
 
-    def __init__(self, env_id: str, env_options: dict, episodes: int, start_timeout_s: float = 120.0) -> None:
+    def __init__(self, env_id: str, env_options: dict, episodes: int) -> None:
         env = one_blas_thread(dict(os.environ))
         env.setdefault("PYTHONUNBUFFERED", "1")
         # The child's stderr is the learner's: its warnings land in logs/learner.log. Same process group as the
@@ -79,7 +79,6 @@ class EvalWorker:
         self._lock = threading.Lock()
         self._ready = False
         self._spec: dict | None = None
-        self.start_timeout_s = start_timeout_s
         write_frame(self.proc.stdin, {"env": env_id, "options": env_options, "episodes": int(episodes)})
 
     def _reply(self) -> dict[str, Any]:
@@ -138,6 +137,15 @@ class EvalWorker:
             self.proc.wait(timeout=5.0)
         finally:
             self.proc.stdout.close()
+
+
+def start_eval_worker(env_id: str, env_options: dict, episodes: int, say=print) -> EvalWorker | None:
+    """An EvalWorker, or None (said once) where the child cannot be started: the caller then evaluates in a thread."""
+    try:
+        return EvalWorker(env_id, env_options, episodes)
+    except OSError as e:
+        say(f"[learner] cannot start the evaluation process ({e}): evaluating in a thread")
+        return None
 
 
 def serve(inp: BinaryIO, out: BinaryIO) -> int:

@@ -143,12 +143,9 @@ class Evaluator:
         self.skipped = 0
         self.worker = worker  # an EvalWorker started earlier (coop.components.run_learner starts it first thing)
         if in_child and self.worker is None:
-            from learner.eval_worker import EvalWorker
+            from learner.eval_worker import start_eval_worker
 
-            try:
-                self.worker = EvalWorker(env_id, env_options, episodes)
-            except OSError as e:
-                self._say(f"[learner] cannot start the evaluation process ({e}): evaluating in a thread")
+            self.worker = start_eval_worker(env_id, env_options, episodes, say)
         self._jobs: queue.Queue = queue.Queue(maxsize=backlog if self.worker is not None else 1)
         self.results: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._loop, name="evaluator", daemon=True)
