@@ -206,6 +206,9 @@ class ActorProcess:
         seed, inc = self.run_cfg.seed, self.cfg.incarnation
         self.rng = np.random.default_rng(actor_seed_words(seed, self.actor_id, inc, salt))
         self._first_seed = first_reset_seed(seed, self.actor_id, inc, salt)
+        self.exploration = self.cfg.exploration_for(self.actor_id)  # (noise_eps, random_eps)
+        if self.cfg.exploration_pairs():
+            self._say(f"exploration: noise_eps {self.exploration[0]}, random_eps {self.exploration[1]} (by actor id)")
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
         self.weights = WeightsSlot(
             self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections, spec=self.spec,
@@ -379,7 +382,7 @@ class ActorProcess:
         acts = np.zeros((m, t_max, s.act_dim), np.float32)
         ret = [0.0] * m
         infos: list[dict] = [{}] * m
-        noise = EpisodeNoise(self.rng, t_max, m, s.act_dim, self.cfg.noise_eps, self.cfg.random_eps, s.max_action)
+        noise = EpisodeNoise(self.rng, t_max, m, s.act_dim, *self.exploration, s.max_action)
         self._refresh_policy()
         version = self.policy.version if self.policy is not None else 0
         cur_g = np.zeros((m, s.goal_dim), np.float32)

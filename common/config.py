@@ -187,6 +187,12 @@ class ActorConfig:
     )
     noise_eps: float = _f(0.2, "Gaussian exploration noise, as a fraction of the action bound.")
     random_eps: float = _f(0.3, "Probability of a uniformly random action instead of the policy's.")
+    exploration_by_actor: str = _f(
+        "",
+        "Per-actor exploration, Ape-X style: comma-separated NOISE_EPS:RANDOM_EPS pairs; actor i uses pair i mod "
+        "their count instead of --noise-eps/--random-eps (e.g. '0.2:0.3,0.05:0.02': even actors explore as usual, "
+        "odd ones act near the greedy policy). Empty: every actor uses --noise-eps/--random-eps.",
+    )
     stats_every_s: float = _f(1.0, "Seconds between actor stats messages.")
     weights_wait_s: float = _f(
         10.0,
@@ -214,8 +220,37 @@ class ActorConfig:
         "trick for pick-and-place. Evaluation episodes never do.",
     )
 
+    def exploration_pairs(self) -> tuple[tuple[float, float], ...]:
+        """`exploration_by_actor` parsed: (noise_eps, random_eps) pairs. ConfigError naming the field if malformed."""
+        text = self.exploration_by_actor.strip()
+        if not text:
+            return ()
+        pairs = []
+        for part in text.split(","):
+            bits = part.strip().split(":")
+            try:
+                noise, rand = (float(b) for b in bits) if len(bits) == 2 else (math.nan, math.nan)
+            except ValueError:
+                noise, rand = math.nan, math.nan
+            if not (math.isfinite(noise) and math.isfinite(rand)):
+                raise ConfigError(
+                    f"exploration_by_actor: expected comma-separated NOISE_EPS:RANDOM_EPS pairs, got {part.strip()!r}"
+                )
+            if noise < 0 or not 0.0 <= rand <= 1.0:
+                raise ConfigError(
+                    f"exploration_by_actor: {part.strip()!r} needs NOISE_EPS >= 0 and RANDOM_EPS in [0, 1]"
+                )
+            pairs.append((noise, rand))
+        return tuple(pairs)
+
+    def exploration_for(self, actor_id: int) -> tuple[float, float]:
+        """(noise_eps, random_eps) of the actor with this id."""
+        pairs = self.exploration_pairs()
+        return pairs[actor_id % len(pairs)] if pairs else (self.noise_eps, self.random_eps)
+
     def validate(self) -> None:
         _positive(self, "envs_per_actor")
+        self.exploration_pairs()
         if not -1 <= self.actor_id <= MAX_ACTOR_ID:
             raise ConfigError(f"actor_id: must be in [0, {MAX_ACTOR_ID}] (or -1: derived), got {self.actor_id}")
         if self.weights_wait_s < 0:

@@ -120,3 +120,14 @@ def test_replay_request_limits_come_from_the_learner_config():
     assert resolve(["replay"], None, {})["replay"].max_batch_size == 256  # the learner's default
     with pytest.raises(ConfigError, match="max_batch_size"):
         resolve(["replay", "learner"], None, {"learner": {"batch_size": 512}, "replay": {"max_batch_size": 256}})
+
+
+def test_exploration_by_actor_pairs_and_errors():
+    c = resolve(["actor"], toml={"actor": {"exploration_by_actor": "0.2:0.3, 0.05:0.02"}})["actor"]
+    assert c.exploration_pairs() == ((0.2, 0.3), (0.05, 0.02))
+    assert [c.exploration_for(i) for i in (0, 1, 2, 1025)] == [(0.2, 0.3), (0.05, 0.02), (0.2, 0.3), (0.05, 0.02)]
+    plain = resolve(["actor"], toml={"actor": {"noise_eps": 0.1, "random_eps": 0.0}})["actor"]
+    assert plain.exploration_pairs() == () and plain.exploration_for(7) == (0.1, 0.0)
+    for bad in ("0.2", "0.2:x", "0.2:0.3:0.1", "-0.1:0.3", "0.2:1.5", "0.2:0.3,", "nan:0.1"):
+        with pytest.raises(ConfigError, match="exploration_by_actor"):
+            resolve(["actor"], toml={"actor": {"exploration_by_actor": bad}})
