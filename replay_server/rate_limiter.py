@@ -18,7 +18,7 @@ from dataclasses import dataclass
 class RateLimiter:
     min_size_to_sample: int
     samples_per_insert: float = 0.0  # 0: no ratio, only the minimum size
-    tolerance: float = 500.0  # in inserted transitions' worth of samples
+    tolerance: float = 100.0  # in inserted transitions' worth of samples (ReplayConfig's default)
 
     def __post_init__(self) -> None:
         if self.min_size_to_sample < 1:

@@ -88,6 +88,6 @@ def test_resume_continues_a_finished_run(tmp_path):
     assert len(finals) == 2
     assert finals[1]["updates"] > finals[0]["updates"] and finals[1]["policy_version"] > finals[0]["policy_version"]
     assert finals[1]["wall_time_s"] > finals[0]["wall_time_s"]
-    # the budget counts the whole run; actors may run ahead of the learner by the rate limiter's tolerance (500
-    # transitions) plus one message before the stop reaches them
+    # the budget counts the whole run; actors may run ahead of the learner by the rate limiter's tolerance (100
+    # transitions by default) plus one message before the stop reaches them
     assert 500 <= finals[0]["env_steps"] <= 500 + 700 and 1000 <= finals[1]["env_steps"] <= 1000 + 700
