@@ -215,8 +215,9 @@ class ActorConfig:
     )
     grasp_start_prob: float = _f(
         0.0,
-        "robosuite:Lift / robosuite:TwoArmLift: probability that a training episode starts grasped (Lift: the cube "
-        "between the fingers; TwoArmLift: both grippers closed on their handles, held arms excepted): the HER paper's "
+        "robosuite:Lift / robosuite:TwoArmLift / FetchPickAndPlace-v4: probability that a training episode starts "
+        "grasped (Lift, PickAndPlace: the object between the fingers; TwoArmLift: both grippers closed on their "
+        "handles, held arms excepted): the HER paper's "
         "trick for pick-and-place. Evaluation episodes never do.",
     )
 
@@ -283,7 +284,7 @@ class ReplayConfig:
         100.0,
         "Allowed drift from the target ratio, in inserted transitions' worth of samples: how far the learner may "
         "train ahead of the data (a burst of updates on the first episodes) or the actors run ahead of the learner "
-        "(episodes from older weights). 500 until 2026-12-17 (docs/performance.md: FetchReach to 95%).",
+        "(episodes from older weights). 500 until 2026-12-17 (docs/performance.md: FetchReach to 95 percent).",
     )
     batches_per_reply: int = _f(2, "Batches served per learner request.")
     max_batch_size: int = _f(
@@ -524,7 +525,7 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
     return out
 
 
-GRASP_START_ENVS = ("robosuite:Lift", "robosuite:TwoArmLift")  # envs with a scripted grasped start
+GRASP_START_ENVS = ("robosuite:Lift", "robosuite:TwoArmLift", "FetchPickAndPlace-v4")  # envs with a scripted grasped start
 def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:
     """The replay server's per-request limits left at 0 come from the run's learner config (its section when resolved
     here, else the TOML's keys, else the defaults): the learner's requests are the only ones it has to serve."""

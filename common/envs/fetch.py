@@ -29,13 +29,77 @@ def make_fetch_env(env_id: str, **options: Any):
         kwargs["max_episode_steps"] = int(horizon)
     fast_obs = kwargs.pop("fast_obs", True)
     camera = kwargs.pop("render_camera", None)
+    grasp_start_prob = float(kwargs.pop("grasp_start_prob", 0.0))
+    if grasp_start_prob and env_id not in GRASP_START_IDS:
+        raise ValueError(f"grasp_start_prob: only {', '.join(GRASP_START_IDS)} start episodes grasped, not {env_id}")
+    if not 0.0 <= grasp_start_prob <= 1.0:
+        raise ValueError(f"grasp_start_prob: must be in [0, 1], got {grasp_start_prob}")
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
         raise ValueError(f"env: cannot make {env_id!r}: {e}") from None
     if camera:
         set_render_camera(env, camera)
-    return speed_up_fetch(env) if fast_obs else env
+    env = speed_up_fetch(env) if fast_obs else env
+    return FetchGraspStart(env, grasp_start_prob) if grasp_start_prob > 0.0 else env
+
+
+GRASP_START_IDS = ("FetchPickAndPlace-v4",)  # Fetch tasks whose object a grasped start can hold
+
+
+def grasp_action(grip: np.ndarray, target: np.ndarray, gripper: float, gain: float = 10.0) -> np.ndarray:
+    """One step of a proportional move of the grip site towards `target` (Fetch actions are 0.05 m per unit),
+    with gripper command `gripper` (+1 open, -1 close). float32 [4], each entry in [-1, 1]."""
+    move = np.clip(gain * (np.asarray(target, np.float64) - np.asarray(grip, np.float64)), -1.0, 1.0)
+    return np.append(move, gripper).astype(np.float32)
+
+
+class FetchGraspStart:
+    """A training-episode start with the object already between the closed fingers, with probability `prob`: after
+    the normal reset, a scripted approach (open, above the object, down onto it, close) runs on the unwrapped env, so
+    its steps neither count towards the episode's length nor appear in it; the episode starts from where it ended,
+    with the reset's goal. The HER paper's trick for pick-and-place (half of the training episodes start grasped);
+    evaluation episodes never do (the evaluator builds its env without this option). Seeded by reset(seed=...)."""
+
+    ABOVE = 0.04  # m above the object's centre before going down
+    APPROACH_STEPS = 14  # at most, per phase
+    CLOSE_STEPS = 4
+
+    def __init__(self, env, prob: float) -> None:
+        self.env, self.prob = env, float(prob)
+        self._rng = np.random.default_rng()
+        self.grasped = False  # whether the last reset started grasped
+
+    def __getattr__(self, name: str):
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self):
+        return self.env.unwrapped
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng([seed, 0x6A5])
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.grasped = bool(self._rng.random() < self.prob)
+        if self.grasped:
+            obs = self._scripted_grasp(obs)
+        return obs, info
+
+    def step(self, action):
+        return self.env.step(action)
+
+    def _scripted_grasp(self, obs: dict) -> dict:
+        u = self.env.unwrapped
+        for phase in ("above", "down", "close"):
+            steps = self.CLOSE_STEPS if phase == "close" else self.APPROACH_STEPS
+            for _ in range(steps):
+                grip, obj = obs["observation"][:3], obs["observation"][3:6]
+                target = obj + np.array([0.0, 0.0, self.ABOVE if phase == "above" else 0.0])
+                obs, *_ = u.step(grasp_action(grip, target, -1.0 if phase == "close" else 1.0))
+                if phase != "close" and np.linalg.norm(obs["observation"][:3] - target) < 0.005:
+                    break
+        return obs
 
 
 def set_render_camera(env, name: str) -> None:
