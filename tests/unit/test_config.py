@@ -1,10 +1,11 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import pytest
 
-from common.config import ConfigError, add_config_args, resolve, to_toml
+from common.config import ConfigError, add_config_args, load_toml, resolve, to_toml
 from coop.cli import build_parser, main
 
 
@@ -131,3 +132,11 @@ def test_exploration_by_actor_pairs_and_errors():
     for bad in ("0.2", "0.2:x", "0.2:0.3:0.1", "-0.1:0.3", "0.2:1.5", "0.2:0.3,", "nan:0.1"):
         with pytest.raises(ConfigError, match="exploration_by_actor"):
             resolve(["actor"], toml={"actor": {"exploration_by_actor": bad}})
+
+
+@pytest.mark.parametrize("recipe", sorted(p.name for p in (Path(__file__).resolve().parents[2] / "deploy").glob("*.toml")))
+def test_every_deploy_recipe_resolves(recipe):
+    """Each recipe in deploy/ is a valid config for every component (a typo or a key that moved would name itself)."""
+    toml = load_toml(Path(__file__).resolve().parents[2] / "deploy" / recipe)
+    cfgs = resolve(["run", "env", "actor", "replay", "learner"], toml=toml)
+    assert cfgs["env"].env
