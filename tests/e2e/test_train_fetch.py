@@ -57,7 +57,9 @@ def _check_policy_lag(header: list[str], rows: list[dict]) -> None:
 # Two actors keep 2 envs each: 4 environments in all, like the one-actor default (2 x 4 = 8 environments learns FetchReach
 # more slowly over 5,000 steps, docs/performance.md finding 13).
 @pytest.mark.parametrize(
-    "mode", [["--two-process"], ["--actors", "2", "--envs-per-actor", "2"]], ids=["two-process", "two-actors"]
+    "mode",
+    [["--two-process"], ["--actors", "2", "--envs-per-actor", "2", "--exploration-by-actor", "0.2:0.3,0.1:0.2"]],
+    ids=["two-process", "two-actors"],
 )
 def test_train_fetch_reach_learns(tmp_path, mode):
     run_dir = tmp_path / "run"
@@ -66,3 +68,6 @@ def test_train_fetch_reach_learns(tmp_path, mode):
     assert "[coop] done" in proc.stdout
     last = _check_run_dir(run_dir, n_actors=1 if "--two-process" in mode else 2)
     assert last["eval_success"] >= 0.9, f"final eval success {last['eval_success']}"
+    if "--exploration-by-actor" in mode:  # each actor process took its own pair
+        for i, pair in enumerate(["noise_eps 0.2, random_eps 0.3", "noise_eps 0.1, random_eps 0.2"]):
+            assert f"exploration: {pair} (by actor id)" in (run_dir / "logs" / f"actor{i}.log").read_text()
