@@ -405,6 +405,10 @@ class LearnerConfig:
     )
     synergy_normalize: bool = _f(True, "Synergy: divide r_int by its running mean (about the last 1000 updates).")
     synergy_clip: float = _f(5.0, "Synergy: clip the (normalised) r_int to [0, clip] before lambda (0: no clip).")
+    synergy_anneal_start: int = _f(
+        0, "Synergy: env steps after which lambda is annealed linearly to 0 over --synergy-anneal-steps."
+    )
+    synergy_anneal_steps: int = _f(0, "Synergy: env steps over which lambda goes to 0 (0: lambda constant).")
 
     def validate(self) -> None:
         _positive(self, "hidden", "layers", "batch_size", "target_update_every", "publish_every", "prefetch")
@@ -423,6 +427,11 @@ class LearnerConfig:
             raise ConfigError(f"synergy_reward: must be one of {', '.join(SYNERGY_REWARDS)}, got {self.synergy_reward!r}")
         if not self.synergy_weight >= 0.0:
             raise ConfigError(f"synergy_weight: must be >= 0, got {self.synergy_weight}")
+        if self.synergy_anneal_start < 0 or self.synergy_anneal_steps < 0:
+            raise ConfigError(
+                f"synergy_anneal_start/synergy_anneal_steps: must be >= 0, got {self.synergy_anneal_start}/"
+                f"{self.synergy_anneal_steps}"
+            )
         if not self.synergy_clip >= 0.0:
             raise ConfigError(f"synergy_clip: must be >= 0 (0: no clip), got {self.synergy_clip}")
         if self.synergy and self.synergy_gradient and self.synergy_reward != "joint":

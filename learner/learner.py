@@ -54,7 +54,7 @@ from learner.batch_source import BatchSource
 from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
-from learner.synergy import SynergyReward, mix_rewards
+from learner.synergy import SynergyReward, annealed_weight, mix_rewards
 from learner.synergy import reward_range as synergy_reward_range
 
 
@@ -283,7 +283,9 @@ class Learner:
             print(
                 f"[learner] synergy: {self.cfg.synergy_reward} reward from {self.cfg.synergy}, lambda "
                 f"{self.cfg.synergy_weight}, normalise {self.cfg.synergy_normalize}, clip {self.cfg.synergy_clip}, "
-                f"analytic gradient {self.cfg.synergy_gradient}; TD target clipped to [{lo:.4g}, {hi:.4g}]",
+                f"analytic gradient {self.cfg.synergy_gradient}; TD target clipped to [{lo:.4g}, {hi:.4g}]"
+                + (f"; lambda annealed to 0 from {self.cfg.synergy_anneal_start} env steps over "
+                   f"{self.cfg.synergy_anneal_steps}" if self.cfg.synergy_anneal_steps else ""),
                 flush=True,
             )
         # What LearnerConfig.precision resolved to on this machine ("auto" -> bf16 or fp32).
@@ -389,6 +391,11 @@ class Learner:
         g = normalize(np.clip(goal, -c, c), self.g_norm.mean, self.g_norm.std, self.cfg.clip_range)
         return np.concatenate([o, g], axis=-1)
 
+    def synergy_weight_now(self) -> float:
+        """The synergy lambda at the run's env steps (`annealed_weight`; the TD clip keeps the full lambda's range)."""
+        c = self.cfg
+        return annealed_weight(c.synergy_weight, self.env_steps, c.synergy_anneal_start, c.synergy_anneal_steps)
+
     def train_step(self, batch: dict) -> None:
         c = self.cfg.clip_obs
         self.o_norm.update(np.clip(batch["obs"], -c, c))
@@ -406,14 +413,15 @@ class Learner:
             obs_raw = torch.from_numpy(np.array(batch["obs"], np.float32)).to(dev)
             next_raw = torch.from_numpy(np.array(batch["next_obs"], np.float32)).to(dev)
             step = self.synergy.update(obs_raw, act, next_raw)
-            rew = mix_rewards(rew, step.bonus, self.cfg.synergy_weight)
+            weight = self.synergy_weight_now()
+            rew = mix_rewards(rew, step.bonus, weight)
             r_sum = float(step.r_int.sum())
             self._synergy_rows.append(
                 (r_sum, float(step.r_int.square().sum()), int(step.r_int.numel()),
-                 self.cfg.synergy_weight * float(step.bonus.mean()), step.joint_loss)
+                 weight * float(step.bonus.mean()), step.joint_loss)
             )
             if self.cfg.synergy_gradient:
-                weight, synergy = self.cfg.synergy_weight, self.synergy
+                synergy = self.synergy
                 actor_bonus = lambda pi: weight * synergy.actor_term(obs_raw, pi)  # noqa: E731
         r = self.agent.update(og, act, rew, nog, actor_bonus=actor_bonus)
         self._losses.append((r.critic_loss, r.actor_loss, r.q_mean))
@@ -610,11 +618,13 @@ class Learner:
         """The row's synergy columns over the updates since the previous row (all None when synergy is off)."""
         rows, self._synergy_rows = self._synergy_rows, []
         out = dict.fromkeys(
-            ("synergy_reward_mean", "synergy_reward_std", "synergy_bonus_mean", "synergy_scale", "f_joint_loss")
+            ("synergy_reward_mean", "synergy_reward_std", "synergy_bonus_mean", "synergy_scale", "f_joint_loss",
+             "synergy_weight")
         )
         if self.synergy is None:
             return out
         out["synergy_scale"] = self.synergy.scale
+        out["synergy_weight"] = self.synergy_weight_now()
         if not rows:
             return out
         a = np.array(rows, dtype=np.float64)

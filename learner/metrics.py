@@ -40,6 +40,7 @@ METRICS_COLUMNS = [
     "policy_lag_min",
     "policy_lag_mean",
     "policy_lag_max",
+    "synergy_weight",  # synergy runs: the lambda in effect (--synergy-anneal-start/-steps), empty otherwise
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag

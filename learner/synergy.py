@@ -70,6 +70,15 @@ def mix_rewards(r_ext: torch.Tensor, bonus: torch.Tensor, weight: float) -> torc
     return r_ext + weight * bonus
 
 
+def annealed_weight(weight: float, env_steps: int, start: int = 0, steps: int = 0) -> float:
+    """lambda in effect at `env_steps`: `weight` up to `start` env steps, then linearly down to 0 over `steps` more
+    (steps 0: `weight` throughout). The bonus is for exploration: once the task's own reward is being collected, a
+    bonus that its running normalisation keeps at ~lambda per step is a moving target for the critic."""
+    if steps <= 0 or env_steps <= start:
+        return float(weight)
+    return float(weight) * max(0.0, 1.0 - (env_steps - start) / steps)
+
+
 def reward_range(weight: float = 0.0, clip: float = 0.0, extrinsic: tuple[float, float] = (-1.0, 0.0)) -> tuple[float, float]:
     """The range of r = r_ext + lambda * bonus with r_ext in `extrinsic` and bonus in [0, clip] (clip 0 with a
     positive weight: unbounded above). weight 0 (synergy off) gives `extrinsic` itself."""

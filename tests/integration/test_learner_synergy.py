@@ -109,3 +109,27 @@ def test_learner_refuses_an_estimator_file_of_another_size(tmp_path, source):
     est = str(write_estimators(tmp_path / "est.pt", obs_dim=OBS_DIM + 1))
     with open_session(ZenohConfig()) as session, pytest.raises(ConfigError, match="^synergy: .*102/8.*101/8"):
         Learner(_cfgs(est), SPEC, source, session, "bad", tmp_path, threading.Event())
+
+
+def test_annealed_lambda_reaches_the_rewards_and_the_metrics(tmp_path, source):
+    """--synergy-anneal-start/-steps: the bonus added to the rewards (and the synergy_weight column) follows the run's
+    env steps: full lambda before the start, half halfway, none after the end; the TD clip keeps the full range."""
+    est = str(write_estimators(tmp_path / "est.pt"))
+    cfgs = _cfgs(est, synergy_anneal_start=1000, synergy_anneal_steps=2000)
+    with open_session(ZenohConfig()) as session:
+        learner = Learner(cfgs, SPEC, source, session, "anneal", tmp_path, threading.Event())
+        try:
+            assert learner.agent.clip_return == pytest.approx((-50.0, 0.1 * 5.0 / 0.02))
+            seen = []
+            for env_steps in (500, 2000, 3500):
+                learner.env_steps_offset = env_steps - learner.env_steps + learner.env_steps_offset
+                assert learner.env_steps == env_steps
+                learner._synergy_rows.clear()
+                _train(learner, source, 2)
+                bonus = [b for *_, b, _loss in learner._synergy_rows]
+                learner._row(learner.env_steps, learner.policy_version, None)
+                seen.append((read_metrics(tmp_path / "metrics.csv")[-1]["synergy_weight"], bonus))
+        finally:
+            learner.close()
+    assert [w for w, _ in seen] == pytest.approx([0.1, 0.05, 0.0])
+    assert all(b > 0 for b in seen[0][1]) and all(b == 0.0 for b in seen[2][1])

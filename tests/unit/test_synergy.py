@@ -25,6 +25,7 @@ from learner.forward_models import (
 )
 from learner.synergy import (
     SynergyReward,
+    annealed_weight,
     compose,
     ema_update,
     mix_rewards,
@@ -393,3 +394,14 @@ def test_coop_train_with_synergy_on_fetch_exits_with_a_clear_message(capsys):
 def test_transitions_subset():
     t = Transitions(torch.arange(6.0).reshape(3, 2), torch.zeros(3, 1), torch.ones(3, 2))
     assert len(t.subset(torch.tensor([0, 2]))) == 2
+
+
+def test_annealed_weight_is_constant_then_linear_to_zero():
+    assert annealed_weight(0.1, 10_000) == 0.1  # no schedule
+    assert annealed_weight(0.1, 10_000, start=5_000, steps=0) == 0.1
+    assert annealed_weight(0.1, 5_000, start=5_000, steps=1_000) == 0.1
+    assert annealed_weight(0.1, 5_500, start=5_000, steps=1_000) == pytest.approx(0.05)
+    assert annealed_weight(0.1, 6_000, start=5_000, steps=1_000) == 0.0
+    assert annealed_weight(0.1, 9_000, start=5_000, steps=1_000) == 0.0
+    with pytest.raises(ConfigError, match="synergy_anneal_start/synergy_anneal_steps"):
+        resolve(["learner"], toml={"learner": {"synergy_anneal_steps": -1}})
