@@ -68,6 +68,8 @@ def reach_distributed(seed: int) -> dict:
         str(EVAL_EPISODES),
         "--log-every-s",
         "5",
+        "--stop-at-success",  # the single-process loop stops at its threshold too; the time to it is the same
+        str(REACH_THRESHOLD),
     ]
     tr = run_coop_train(flags, 900.0, NAME)
     if tr.rc != 0 or not tr.rows:
@@ -84,7 +86,7 @@ def reach_distributed(seed: int) -> dict:
         NAME,
         f"seed {seed}: coop train (defaults): {REACH_THRESHOLD:.0%} at {offset + wall:.1f} s from the command's start "
         f"({offset:.2f} s of it before the launch time; the learner's first line {tr.learner_start_s:.1f} s in), "
-        f"{steps:.0f} env steps; the whole {REACH_BUDGET}-step run took {tr.wall_s:.1f} s",
+        f"{steps:.0f} env steps; the command took {tr.wall_s:.1f} s (it stops at {REACH_THRESHOLD:.0%}, --stop-at-success)",
     )
     return {"wall_s": offset + wall, "env_steps": steps, "launch_offset_s": offset, "learner_start_s": tr.learner_start_s,
             "launcher_wall_s": tr.wall_s, "final_success": tr.final.get("eval_success")}
@@ -175,7 +177,8 @@ def push_seed(seed: int, recipe: Path, budget: int = PUSH_BUDGET) -> dict:
     """One run of `recipe` on FetchPush-v4 with `seed`: seconds (from the command's start) and env steps to 50% and
     90% evaluation success (NaN if not reached within `budget`)."""
     flags = ["--config", str(recipe), "--env", FETCH_PUSH, "--seed", str(seed), "--total-env-steps", str(budget),
-             "--eval-every", str(PUSH_EVAL_EVERY), "--eval-episodes", str(EVAL_EPISODES), "--log-every-s", "30"]
+             "--eval-every", str(PUSH_EVAL_EVERY), "--eval-episodes", str(EVAL_EPISODES), "--log-every-s", "30",
+             "--stop-at-success", "0.9"]  # nothing after 90% is measured: the next seed starts sooner
     tr = run_coop_train(flags, 4 * 3600.0, NAME)
     offset = tr.launch_offset_s if tr.launch_offset_s == tr.launch_offset_s else 0.0
     out = {"seed": seed, "recipe": str(recipe), "rc": tr.rc}

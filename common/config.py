@@ -41,6 +41,11 @@ class RunConfig:
     total_env_steps: int = _f(5000, "Training budget in env steps (transitions inserted into replay).")
     eval_every: int = _f(1000, "Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = _f(10, "Episodes per evaluation.")
+    stop_at_success: float = _f(
+        0.0,
+        "End the run at the first evaluation whose success reaches this, in (0, 1] (0: off, train to "
+        "--total-env-steps): the final evaluation, row and checkpoint come as at the budget's end.",
+    )
     eval_process: bool = _f(
         True,
         "Run the learner's evaluations in a child process (off: in a thread of the learner, which then shares its GIL "
@@ -75,6 +80,8 @@ class RunConfig:
 
     def validate(self) -> None:
         _positive(self, "total_env_steps", "eval_every", "eval_episodes", "actors", "restart_window_s")
+        if not 0.0 <= self.stop_at_success <= 1.0:
+            raise ConfigError(f"stop_at_success: must be in [0, 1] (0: off), got {self.stop_at_success}")
         if self.max_restarts < 0 or self.restart_backoff_s < 0:
             raise ConfigError("max_restarts / restart_backoff_s: must be >= 0")
         if self.seed < 0:

@@ -528,6 +528,10 @@ class Learner:
                     )
                     next_eval = (self.env_steps // run.eval_every + 1) * run.eval_every
                 self._drain_evaluations()
+                if 0.0 < run.stop_at_success <= self.last_eval_success:  # nan (no evaluation yet) compares False
+                    self._say(f"[learner] evaluation success {self.last_eval_success:.2f} >= --stop-at-success "
+                              f"{run.stop_at_success:g} at {self.env_steps} env steps: finishing")
+                    break
                 if now >= next_log:
                     self._row(self.env_steps, self.policy_version, None)
                     next_log = now + run.log_every_s

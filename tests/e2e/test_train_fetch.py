@@ -71,3 +71,20 @@ def test_train_fetch_reach_learns(tmp_path, mode):
     if "--exploration-by-actor" in mode:  # each actor process took its own pair
         for i, pair in enumerate(["noise_eps 0.2, random_eps 0.3", "noise_eps 0.1, random_eps 0.2"]):
             assert f"exploration: {pair} (by actor id)" in (run_dir / "logs" / f"actor{i}.log").read_text()
+
+
+def test_stop_at_success_ends_the_run_at_the_first_evaluation_that_reaches_it(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = coop("train", "--env", "FetchReach-v4", "--total-env-steps", "50000", "--eval-every", "500",
+                "--eval-episodes", "10", "--stop-at-success", "0.5", "--run-dir", str(run_dir), "--seed", "1",
+                timeout=400)
+    assert "[coop] done" in proc.stdout and "--stop-at-success 0.5" in proc.stdout
+    rows = read_metrics(run_dir / "metrics.csv")
+    evals = [r for r in rows if r["eval_success"] is not None and r["final"] != 1.0]
+    reached = [i for i, r in enumerate(evals) if r["eval_success"] >= 0.5]
+    assert reached, "the run stopped without an evaluation at 0.5"
+    last = final_row(run_dir)
+    assert last["env_steps"] < 50000 and (run_dir / "checkpoints" / "latest.pt").exists()
+    # at most the evaluations already queued behind the first one that reached it came after it
+    assert len(evals) - 1 - reached[0] <= 4
+    assert processes_mentioning(str(run_dir)) == []
