@@ -18,6 +18,7 @@ Call loop::
 
 from __future__ import annotations
 
+import io
 import queue
 import threading
 import time
@@ -28,6 +29,7 @@ import numpy as np
 import torch
 import zenoh
 
+from common.durable import atomic_write_bytes
 from common.envs import EnvSpec, make_env
 from common.evaluation import EvalResult, run_episodes
 from common.messages import (
@@ -312,6 +314,7 @@ class Learner:
         self._rates_from = (time.monotonic(), 0, 0)  # (time, env_steps, updates) at the previous metrics row
         self.last_eval_success = float("nan")
         self.checkpoints = CheckpointStore(self.run_dir / "checkpoints", self.cfg.keep_checkpoints)
+        self._best_success: float | None = None  # best periodic evaluation so far (read from best_policy.pt lazily)
         self.cadence = Cadence(self.cfg.checkpoint_every, self.cfg.checkpoint_every_s)
         self.lease = VersionLease(self.checkpoints.dir / "policy_version.lease")
         self._resumed_incarnation = 0
@@ -556,6 +559,31 @@ class Learner:
         while not self.evaluator.results.empty():
             job, res = self.evaluator.results.get()
             self._row(job.env_steps, job.policy_version, res, wall_time_s=job.wall_time_s)
+            self.keep_best(job.weights, job.env_steps, res)
+
+    @property
+    def best_policy_path(self) -> Path:
+        return self.run_dir / "checkpoints" / BEST_POLICY
+
+    def keep_best(self, weights: Weights, env_steps: int, res: EvalResult) -> bool:
+        """Write the evaluated policy to checkpoints/best_policy.pt when its periodic evaluation beat every earlier one
+        of the run (a restarted learner reads the file's score back): the policy a curve's peak was measured on,
+        for `coop eval --checkpoint` on fresh episodes. The latest checkpoint is often in a dip by then, and the
+        numbered ones are kept by time, not by score. True when written."""
+        if self._best_success is None:
+            self._best_success = read_best_success(self.best_policy_path)
+        if not res.success_rate > self._best_success:
+            return False
+        state = {
+            "kind": BEST_POLICY_KIND, "weights": weights.encode(), "policy_version": int(weights.policy_version),
+            "env_steps": int(env_steps), "eval_success": float(res.success_rate), "eval_episodes": int(res.episodes),
+            "env": self.env_cfg.env, "env_options": self.env_cfg.env_options(), "spec": self.spec.__dict__,
+        }
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        atomic_write_bytes(self.best_policy_path, buf.getvalue())
+        self._best_success = float(res.success_rate)
+        return True
 
     def finish(self) -> None:
         """Final evaluation (synchronous), final row, checkpoint, then tell every component to stop.
@@ -574,6 +602,7 @@ class Learner:
                 self._drain_evaluations()
                 res = self.evaluator.evaluate_now(w, self._eval_seed())
                 self._row(self.env_steps, self.policy_version, res, final=True)
+                self.keep_best(w, self.env_steps, res)
             finally:
                 self.save_checkpoint(numbered=True)
         self._publish_stats()
@@ -764,9 +793,24 @@ class Learner:
                 pass
 
 
+BEST_POLICY = "best_policy.pt"  # in RUN_DIR/checkpoints: the policy of the run's best periodic evaluation
+BEST_POLICY_KIND = "best_policy"
+
+
+def read_best_success(path: Path) -> float:
+    """The evaluation success recorded in a best-policy file; -1 when there is none (or it cannot be read)."""
+    try:
+        return float(torch.load(path, map_location="cpu", weights_only=False)["eval_success"])
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError):
+        return -1.0
+
+
 def weights_from_checkpoint(path: str | Path) -> tuple[Weights, dict]:
-    """The actor and normaliser of a checkpoint as broadcast `Weights`, plus the checkpoint's metadata."""
+    """The actor and normaliser of a checkpoint as broadcast `Weights`, plus the checkpoint's metadata. A best-policy
+    file (`Learner.keep_best`) holds the `Weights` as they were evaluated."""
     state = torch.load(path, map_location="cpu", weights_only=False)
+    if state.get("kind") == BEST_POLICY_KIND:
+        return Weights.decode(state["weights"]), state
     lc = state["learner_cfg"]
     spec = state["spec"]
     from learner.networks import Actor

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 import tomllib
+import torch
 
 from learner.metrics import read_metrics
 from tests.e2e.helpers import coop, final_row, processes_mentioning
@@ -88,3 +90,10 @@ def test_stop_at_success_ends_the_run_at_the_first_evaluation_that_reaches_it(tm
     # at most the evaluations already queued behind the first one that reached it came after it
     assert len(evals) - 1 - reached[0] <= 4
     assert processes_mentioning(str(run_dir)) == []
+    # the policy of the best evaluation was kept, and `coop eval` takes it like a checkpoint
+    best = max(r["eval_success"] for r in rows if r["eval_success"] is not None)
+    kept = torch.load(run_dir / "checkpoints" / "best_policy.pt", weights_only=False)
+    assert kept["eval_success"] == best and kept["env"] == "FetchReach-v4"
+    out = coop("eval", "--checkpoint", str(run_dir / "checkpoints" / "best_policy.pt"), "--episodes", "5", timeout=120)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["episodes"] == 5 and result["policy_version"] == kept["policy_version"]
