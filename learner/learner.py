@@ -56,7 +56,7 @@ from learner.batch_source import BatchSource
 from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
-from learner.synergy import SynergyReward, annealed_weight, mix_rewards
+from learner.synergy import SynergyReward, annealed_weight, mix_rewards, return_bounds
 from learner.synergy import reward_range as synergy_reward_range
 
 
@@ -395,7 +395,7 @@ class Learner:
         return np.concatenate([o, g], axis=-1)
 
     def synergy_weight_now(self) -> float:
-        """The synergy lambda at the run's env steps (`annealed_weight`; the TD clip keeps the full lambda's range)."""
+        """The synergy lambda at the run's env steps (`annealed_weight`; the TD clip follows it in train_step)."""
         c = self.cfg
         return annealed_weight(c.synergy_weight, self.env_steps, c.synergy_anneal_start, c.synergy_anneal_steps)
 
@@ -417,6 +417,9 @@ class Learner:
             next_raw = torch.from_numpy(np.array(batch["next_obs"], np.float32)).to(dev)
             step = self.synergy.update(obs_raw, act, next_raw)
             weight = self.synergy_weight_now()
+            # The TD clip follows the reward range in effect: an annealed lambda shrinks it back towards [-1/(1-g), 0]
+            # (a range left open above the returns that exist lets the critic overestimate into it).
+            self.agent.clip_return = return_bounds(*synergy_reward_range(weight, self.cfg.synergy_clip), self.cfg.gamma)
             rew = mix_rewards(rew, step.bonus, weight)
             r_sum = float(step.r_int.sum())
             self._synergy_rows.append(

@@ -113,14 +113,14 @@ def test_learner_refuses_an_estimator_file_of_another_size(tmp_path, source):
 
 def test_annealed_lambda_reaches_the_rewards_and_the_metrics(tmp_path, source):
     """--synergy-anneal-start/-steps: the bonus added to the rewards (and the synergy_weight column) follows the run's
-    env steps: full lambda before the start, half halfway, none after the end; the TD clip keeps the full range."""
+    env steps: full lambda before the start, half halfway, none after the end; so does the TD clip's upper end."""
     est = str(write_estimators(tmp_path / "est.pt"))
     cfgs = _cfgs(est, synergy_anneal_start=1000, synergy_anneal_steps=2000)
     with open_session(ZenohConfig()) as session:
         learner = Learner(cfgs, SPEC, source, session, "anneal", tmp_path, threading.Event())
         try:
             assert learner.agent.clip_return == pytest.approx((-50.0, 0.1 * 5.0 / 0.02))
-            seen = []
+            seen, clips = [], []
             for env_steps in (500, 2000, 3500):
                 learner.env_steps_offset = env_steps - learner.env_steps + learner.env_steps_offset
                 assert learner.env_steps == env_steps
@@ -129,7 +129,10 @@ def test_annealed_lambda_reaches_the_rewards_and_the_metrics(tmp_path, source):
                 bonus = [b for *_, b, _loss in learner._synergy_rows]
                 learner._row(learner.env_steps, learner.policy_version, None)
                 seen.append((read_metrics(tmp_path / "metrics.csv")[-1]["synergy_weight"], bonus))
+                clips.append(learner.agent.clip_return)
         finally:
             learner.close()
     assert [w for w, _ in seen] == pytest.approx([0.1, 0.05, 0.0])
+    # the TD clip follows the lambda in effect: lambda * clip / (1 - gamma) above, then none once annealed away
+    assert clips == [pytest.approx((-50.0, 25.0)), pytest.approx((-50.0, 12.5)), pytest.approx((-50.0, 0.0))]
     assert all(b > 0 for b in seen[0][1]) and all(b == 0.0 for b in seen[2][1])
