@@ -56,7 +56,7 @@ from learner.batch_source import BatchSource
 from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
-from learner.synergy import SynergyReward, annealed_weight, mix_rewards, return_bounds
+from learner.synergy import SynergyReward, annealed_weight, mix_rewards
 from learner.synergy import reward_range as synergy_reward_range
 
 
@@ -419,7 +419,7 @@ class Learner:
             weight = self.synergy_weight_now()
             # The TD clip follows the reward range in effect: an annealed lambda shrinks it back towards [-1/(1-g), 0]
             # (a range left open above the returns that exist lets the critic overestimate into it).
-            self.agent.clip_return = return_bounds(*synergy_reward_range(weight, self.cfg.synergy_clip), self.cfg.gamma)
+            self.agent.clip_return = self.synergy.return_range(self.cfg.gamma, weight)
             rew = mix_rewards(rew, step.bonus, weight)
             r_sum = float(step.r_int.sum())
             self._synergy_rows.append(

@@ -301,9 +301,9 @@ class SynergyReward:
             self.f_joint.requires_grad_(True)
         return r / self.scale
 
-    def return_range(self, gamma: float) -> tuple[float, float]:
-        """The TD target's clip range for this bonus (docs/design.md, "Synergy")."""
-        return return_bounds(*reward_range(self.weight, self.clip), gamma)
+    def return_range(self, gamma: float, weight: float | None = None) -> tuple[float, float]:
+        """The TD target's clip range for this bonus at `weight` (default: the full lambda; docs/design.md, "Synergy")."""
+        return return_bounds(*reward_range(self.weight if weight is None else weight, self.clip), gamma)
 
     # ---------------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
