@@ -138,6 +138,28 @@ class DDPG:
             "critic_opt": self.critic_opt.state_dict(),
         }
 
-    def load_state_dict(self, d: dict) -> None:
+    def load_state_dict(self, d: dict) -> list[str]:
+        """Load a checkpoint's networks and optimiser moments. The learning rates stay this config's (a resumed run
+        given another --lr-actor / --lr-critic uses it; the checkpoint's would otherwise come back with the optimiser
+        state). Returns one line per rate that changed, for the log."""
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
             getattr(self, name).load_state_dict(d[name])
+        changed = []
+        for opt_name, field in (("actor_opt", "lr_actor"), ("critic_opt", "lr_critic")):
+            want = float(getattr(self.cfg, field))
+            old = set_learning_rate(getattr(self, opt_name), want)
+            if old != want:
+                changed.append(f"{field} {old:g} (checkpoint) -> {want:g} (config)")
+        return changed
+
+
+def set_learning_rate(opt, lr: float) -> float:
+    """Set the learning rate of `opt` (FusedAdam or a torch optimiser, every group); returns the previous one."""
+    if hasattr(opt, "param_groups") and not hasattr(opt, "lr"):
+        old = float(opt.param_groups[0]["lr"])
+        for g in opt.param_groups:
+            g["lr"] = lr
+        return old
+    old = float(opt.lr)
+    opt.lr = float(lr)
+    return old

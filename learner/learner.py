@@ -753,7 +753,8 @@ class Learner:
         state, path = self.checkpoints.load_newest(map_location=self.device, log=self._say)
         self._say(f"[learner] resuming from {path}: updates={state['updates']} policy_version={state['policy_version']} "
                   f"env_steps={state.get('env_steps', 0)}")
-        self.agent.load_state_dict(state["agent"])
+        for line in self.agent.load_state_dict(state["agent"]):
+            self._say(f"[learner] resume: {line}")
         self.o_norm.load_state_dict(state["o_norm"])
         self.g_norm.load_state_dict(state["g_norm"])
         self.updates = int(state["updates"])

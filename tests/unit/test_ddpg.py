@@ -59,6 +59,23 @@ def test_update_lowers_critic_loss_on_fixed_batch():
     assert any(not torch.equal(x, y) for x, y in zip(before, agent.critic_target.parameters(), strict=False))
 
 
+
+def test_resumed_agent_keeps_its_configs_learning_rates_and_the_checkpoints_moments():
+    torch.manual_seed(0)
+    old = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2, lr_actor=1e-3, lr_critic=1e-3), torch.device("cpu"))
+    _fit_fixed_batch(old)
+    new = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2, lr_actor=3e-4, lr_critic=5e-4), torch.device("cpu"))
+    changed = new.load_state_dict(old.state_dict())
+    assert changed == ["lr_actor 0.001 (checkpoint) -> 0.0003 (config)",
+                       "lr_critic 0.001 (checkpoint) -> 0.0005 (config)"]
+    for opt, lr in ((new.actor_opt, 3e-4), (new.critic_opt, 5e-4)):
+        assert opt.state_dict()["param_groups"][0]["lr"] == lr
+    # the moments came from the checkpoint
+    moments = lambda opt: [s["exp_avg"] for s in opt.state_dict()["state"].values()]  # noqa: E731
+    assert all(torch.equal(a, b) for a, b in zip(moments(new.critic_opt), moments(old.critic_opt), strict=True))
+    same = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2), torch.device("cpu"))
+    assert same.load_state_dict(old.state_dict()) == []
+
 def test_resolve_precision():
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert resolve_precision("fp32", cpu) is None
