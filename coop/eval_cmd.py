@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"episodes: must be >= 1, got {args.episodes}")
     render = bool(args.video or args.frames)
     if render:
-        from common.envs.rendering import offscreen_gl_problem, rendering_env
+        from common.envs.rendering import offscreen_gl_problem, release_gl, rendering_env
 
         # MuJoCo picks its GL backend at import time, so this must precede any simulator import.
         os.environ.update(rendering_env())
@@ -195,6 +195,8 @@ def run(args: argparse.Namespace) -> int:
         if video is not None:
             video.close()
         env.close()
+        if render:
+            release_gl(env)
 
     total = EvalResult(args.episodes, successes, float(np.mean(returns)), flag_counts=flags)
     lo, hi = total.wilson_interval()

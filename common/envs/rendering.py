@@ -69,3 +69,25 @@ def offscreen_gl_problem(environ: dict[str, str] | None = None) -> str | None:
     says what is missing and how to install it. Probed once per backend, in a child process (about a second)."""
     env = rendering_env(environ)
     return _probe(env["MUJOCO_GL"], env.get("PYOPENGL_PLATFORM", ""))
+
+
+def release_gl(env) -> int:
+    """Free a closed gymnasium MuJoCo env's off-screen GL contexts now, while the GL modules are still alive.
+
+    gymnasium's `MujocoRenderer.close()` frees its viewers' contexts but keeps the viewer objects; their `__del__`
+    frees again at interpreter exit, when mujoco's osmesa module is torn down, and prints "Exception ignored ...
+    'NoneType' object has no attribute 'OSMesaDestroyContext'". Dropping them here (after `env.close()`) makes that
+    second free run while it still works. Returns the number of viewers dropped (0 for envs without them).
+    """
+    import gc
+
+    renderer = getattr(getattr(env, "unwrapped", env), "mujoco_renderer", None)
+    viewers = getattr(renderer, "_viewers", None)
+    if not isinstance(viewers, dict) or not viewers:
+        return 0
+    n = len(viewers)
+    viewers.clear()
+    if getattr(renderer, "viewer", None) is not None:
+        renderer.viewer = None
+    gc.collect()
+    return n

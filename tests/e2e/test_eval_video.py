@@ -63,23 +63,11 @@ def test_eval_video_has_one_frame_per_step_plus_reset(run_dir, tmp_path, offscre
     import imageio.v2 as imageio
 
     video = tmp_path / "reach.mp4"
-    out = _last_json(
-        _coop(
-            "eval",
-            "--checkpoint",
-            str(run_dir / "checkpoints" / "latest.pt"),
-            "--episodes",
-            "2",
-            "--horizon",
-            "10",
-            "--video",
-            str(video),
-            "--fps",
-            "10",
-            "--frames",
-            str(tmp_path / "strip.png"),
-        )
-    )
+    proc = _coop("eval", "--checkpoint", str(run_dir / "checkpoints" / "latest.pt"), "--episodes", "2", "--horizon", "10",
+                 "--video", str(video), "--fps", "10", "--frames", str(tmp_path / "strip.png"))
+    out = _last_json(proc)
+    # the GL contexts are freed before exit (no "Exception ignored ... OSMesaDestroyContext" at interpreter teardown)
+    assert "Exception ignored" not in proc.stderr, proc.stderr[-2000:]
     strip = imageio.imread(tmp_path / "strip.png")
     assert strip.shape == (480, 5 * 480, 3)
     expected = 2 * (10 + 1)
