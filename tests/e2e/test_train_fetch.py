@@ -66,10 +66,16 @@ def _check_policy_lag(header: list[str], rows: list[dict]) -> None:
 def test_train_fetch_reach_learns(tmp_path, mode):
     run_dir = tmp_path / "run"
     proc = coop("train", *mode, "--env", "FetchReach-v4", "--total-env-steps", str(BUDGET), "--eval-every", "1000",
-                "--eval-episodes", "20", "--run-dir", str(run_dir), "--seed", "1", timeout=400)
+                "--eval-episodes", "40", "--run-dir", str(run_dir), "--seed", "1", timeout=400)
     assert "[coop] done" in proc.stdout
     last = _check_run_dir(run_dir, n_actors=1 if "--two-process" in mode else 2)
-    assert last["eval_success"] >= 0.9, f"final eval success {last['eval_success']}"
+    # Learned: an evaluation reached 0.9; and kept: the final one is still >= 0.8 (the random policy: ~0.05). Runs are
+    # not deterministic across processes, and DDPG+HER on FetchReach dips now and then on the way: one CI run of this
+    # test went 0.95, 0.55, 0.50, 0.75, 0.85 (20 episodes each) where eight others ended at 1.0; a final >= 0.9 alone
+    # failed that run although it had learned.
+    evals = [r["eval_success"] for r in read_metrics(run_dir / "metrics.csv") if r["eval_success"] is not None]
+    assert max(evals) >= 0.9, f"no evaluation reached 0.9: {evals}"
+    assert last["eval_success"] >= 0.8, f"final eval success {last['eval_success']} (evaluations {evals})"
     if "--exploration-by-actor" in mode:  # each actor process took its own pair
         for i, pair in enumerate(["noise_eps 0.2, random_eps 0.3", "noise_eps 0.1, random_eps 0.2"]):
             assert f"exploration: {pair} (by actor id)" in (run_dir / "logs" / f"actor{i}.log").read_text()
