@@ -9,7 +9,9 @@ Episodes are the same as the learner's evaluation: no exploration noise, success
 each episode's last step, episode i reset with seed ``--seed + i``. The last line printed is one JSON object with
 ``success_rate``, ``episodes``, ``successes``, ``mean_return`` and the 95% Wilson interval ``ci_low``, ``ci_high``,
 plus ``<flag>_rate`` for each other boolean in the last step's info (robosuite: ``robosuite_success_rate``, the share
-of episodes that pass robosuite's own success check, e.g. the cube lifted for Lift).
+of episodes that pass robosuite's own success check, e.g. the cube lifted for Lift), and ``outcomes``: episodes per
+way they ended (``success``, ``reached_then_lost``, ``moved_not_reached``, ``not_moved``; `common.evaluation.
+episode_outcome`), so a failing policy shows whether it never touched the object or dropped it.
 """
 
 from __future__ import annotations
@@ -147,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("camera: only with --video or --frames")
 
     from common.envs import env_spec, make_env
-    from common.evaluation import EvalResult, run_episodes
+    from common.evaluation import OUTCOMES, EvalResult, run_episodes
 
     out_json = _out_json_path(args) if args.out_json is not None else None
     env = make_env(env_id, **options)
@@ -171,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         if args.video:
             video = _open_video(Path(args.video), fps)
         rng = np.random.default_rng(args.seed)
-        successes, returns, n_frames, flags = 0, [], 0, {}
+        successes, returns, n_frames, flags, outcomes = 0, [], 0, {}, {}
         t0 = time.monotonic()
         for i in range(args.episodes):
             # One episode per call keeps at most one episode's frames in memory; the shared rng and seed + i make
@@ -184,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
             returns.append(res.mean_return)
             for key, n in res.flag_counts.items():
                 flags[key] = flags.get(key, 0) + n
+            for key, n in res.outcomes.items():
+                outcomes[key] = outcomes.get(key, 0) + n
             for frame in res.frames if video is not None else ():
                 video.append_data(frame)
                 n_frames += 1
@@ -210,6 +214,8 @@ def run(args: argparse.Namespace) -> int:
         "ci_high": hi,
         # rate of each other boolean flag in the last step's info, e.g. robosuite's own success check
         **{f"{key}_rate": total.flag_rate(key) for key in sorted(flags)},
+        # why episodes ended as they did (common/evaluation.py, episode_outcome)
+        "outcomes": {key: outcomes.get(key, 0) for key in OUTCOMES},
         "env": env_id,
         "policy": "random" if policy is None else "checkpoint",
         **meta,
@@ -225,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
         f"mean return {total.mean_return:.2f}",
         flush=True,
     )
+    print("[eval] outcomes: " + ", ".join(f"{key} {outcomes.get(key, 0)}" for key in OUTCOMES), flush=True)
     out = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
     if out_json is not None:
         out_json.parent.mkdir(parents=True, exist_ok=True)

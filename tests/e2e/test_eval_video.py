@@ -97,6 +97,7 @@ def test_random_with_env_needs_no_run(tmp_path):
     path = tmp_path / "baseline.json"
     out = _last_json(_coop("eval", "--random", "--env", "FetchReach-v4", "--episodes", "4", "--out-json", str(path)))
     assert out["episodes"] == 4 and json.loads(path.read_text())["success_rate"] == out["success_rate"]
+    assert sum(out["outcomes"].values()) == 4 and out["outcomes"]["success"] == out["successes"]
 
 
 def test_eval_errors_name_the_problem(tmp_path):

@@ -20,7 +20,8 @@ class _ScriptedEnv:
         return self._ob(), {}
 
     def _ob(self):
-        return {"observation": np.zeros(4, np.float32), "desired_goal": np.zeros(3, np.float32)}
+        return {"observation": np.zeros(4, np.float32), "desired_goal": np.zeros(3, np.float32),
+                "achieved_goal": np.zeros(3, np.float32)}
 
     def step(self, action):
         self.t += 1
@@ -34,6 +35,7 @@ def test_successes_returns_and_flags_come_from_the_last_step():
     assert (res.episodes, res.successes, res.mean_return) == (6, 3, -3.0)  # seeds 0, 2, 4 succeed
     assert res.flag_counts == {"flag": 2}  # seeds 0 and 3; the non-boolean "n" is not a flag
     assert res.flag_rate("flag") == 2 / 6 and res.flag_rate("robosuite_success") is None
+    assert res.outcomes == {"success": 3, "not_moved": 3}  # the fake's achieved goal never moves
 
 
 def test_random_policy_and_wilson_interval():
@@ -42,3 +44,16 @@ def test_random_policy_and_wilson_interval():
     lo, hi = res.wilson_interval()
     assert 0.0 < lo < 0.5 < hi < 1.0
     assert EvalResult(10, 10, 0.0).wilson_interval()[1] == pytest.approx(1.0)
+
+
+def test_episode_outcome_tells_dropped_from_never_moved():
+    from common.evaluation import episode_outcome
+
+    start = np.zeros(6)  # two 3-D blocks, like TwoArmLift's handles
+    lifted = np.array([0, 0, 0.2, 0, 0, 0.2])
+    assert episode_outcome([False, True, True], start, lifted, 0.05) == "success"
+    assert episode_outcome([False, True, False], start, start, 0.05) == "reached_then_lost"
+    assert episode_outcome([False, False], start, np.array([0, 0, 0.06, 0, 0, 0]), 0.05) == "moved_not_reached"
+    assert episode_outcome([False, False], start, np.array([0, 0.04, 0, 0, 0, 0.04]), 0.05) == "not_moved"
+    assert episode_outcome([], np.zeros(3), np.zeros(3), 0.05) == "not_moved"
+
