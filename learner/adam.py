@@ -102,3 +102,15 @@ def make_adam(params: Iterable[torch.nn.Parameter], lr: float, device: torch.dev
     if fused_kernel_available(device):
         return FusedAdam(params, lr)
     return torch.optim.Adam(params, lr=lr, fused=device.type == "cuda" or None)
+
+
+def set_learning_rate(opt, lr: float) -> float:
+    """Set the learning rate of an optimiser from `make_adam` (FusedAdam, or torch.optim.Adam's every group); returns
+    the previous one."""
+    if isinstance(opt, FusedAdam):
+        old, opt.lr = opt.lr, float(lr)
+        return old
+    old = float(opt.param_groups[0]["lr"])
+    for g in opt.param_groups:
+        g["lr"] = float(lr)
+    return old

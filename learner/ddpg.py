@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from common.config import LearnerConfig
-from learner.adam import make_adam
+from learner.adam import make_adam, set_learning_rate
 from learner.networks import Actor, Critic, resolve_precision
 
 
@@ -152,14 +152,3 @@ class DDPG:
                 changed.append(f"{field} {old:g} (checkpoint) -> {want:g} (config)")
         return changed
 
-
-def set_learning_rate(opt, lr: float) -> float:
-    """Set the learning rate of `opt` (FusedAdam or a torch optimiser, every group); returns the previous one."""
-    if hasattr(opt, "param_groups") and not hasattr(opt, "lr"):
-        old = float(opt.param_groups[0]["lr"])
-        for g in opt.param_groups:
-            g["lr"] = lr
-        return old
-    old = float(opt.lr)
-    opt.lr = float(lr)
-    return old

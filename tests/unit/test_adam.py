@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from learner.adam import FusedAdam, fused_kernel_available, make_adam
+from learner.adam import FusedAdam, fused_kernel_available, make_adam, set_learning_rate
 
 pytestmark = pytest.mark.skipif(not fused_kernel_available(torch.device("cpu")), reason="no fused Adam kernel")
 
@@ -98,3 +98,10 @@ def test_state_is_torch_adams_view_of_the_live_moments():
     first = next(iter(net.parameters()))
     ours.state[first]["exp_avg"].zero_()  # a view, not a copy
     assert float(ours.exp_avg[0].abs().sum()) == 0.0
+
+
+def test_set_learning_rate_on_both_optimisers_returns_the_old_rate():
+    for opt in (FusedAdam([torch.nn.Parameter(torch.zeros(3))], 1e-3),
+                torch.optim.Adam([torch.nn.Parameter(torch.zeros(3))], lr=1e-3)):
+        assert set_learning_rate(opt, 5e-4) == 1e-3
+        assert opt.state_dict()["param_groups"][0]["lr"] == 5e-4
