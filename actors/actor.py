@@ -34,7 +34,7 @@ import zenoh
 
 from actors.held import HeldEpisodes
 from actors.unacked import UnackedEpisodes
-from common.envs import EnvSpec, env_spec, make_env
+from common.envs import EnvSpec, env_spec, make_env, set_grasp_start_prob
 from common.messages import (
     MAX_ACTOR_ID,
     Ack,
@@ -55,6 +55,7 @@ from common.messages import (
 )
 from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
+from common.schedule import describe_change, keys_used, phase_at, settings_at
 from common.transport import via_shared_memory
 from common.validation import actor_ident, check_weights
 
@@ -198,7 +199,12 @@ class ActorProcess:
         self.actor_id, salt = self._take_id()
         self.ident = str(self.actor_id)
         opts = self.env_cfg.env_options()
-        if self.cfg.grasp_start_prob > 0.0:  # training episodes only (checked against the env by config.resolve)
+        self._phases = self.run_cfg.phases()  # --schedule (common.schedule): followed by the weights' env_steps
+        self._phase = 0
+        self._schedule_settings: dict[str, float] = {}
+        if self.cfg.grasp_start_prob > 0.0 or "grasp_start_prob" in keys_used(self._phases):
+            # training episodes only (checked against the env by config.resolve); a schedule that changes the share
+            # needs the envs built with the option, even at 0
             opts["grasp_start_prob"] = self.cfg.grasp_start_prob
         self.envs = [make_env(self.env_cfg.env, **opts) for _ in range(self.cfg.envs_per_actor)]
         self._executed = [executed_action_fn(env) for env in self.envs]
@@ -207,6 +213,10 @@ class ActorProcess:
         self.rng = np.random.default_rng(actor_seed_words(seed, self.actor_id, inc, salt))
         self._first_seed = first_reset_seed(seed, self.actor_id, inc, salt)
         self.exploration = self.cfg.exploration_for(self.actor_id)  # (noise_eps, random_eps)
+        self._schedule_base = {
+            "noise_eps": self.exploration[0], "random_eps": self.exploration[1],
+            "grasp_start_prob": self.cfg.grasp_start_prob,
+        }
         if self.cfg.exploration_pairs():
             self._say(f"exploration: noise_eps {self.exploration[0]}, random_eps {self.exploration[1]} (by actor id)")
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
@@ -365,6 +375,30 @@ class ActorProcess:
             self.policy = NumpyPolicy(w)
             self._policy_weights = w
 
+    def apply_schedule(self) -> str:
+        """Put the actor settings of the --schedule phase that the newest weights' env_steps are in into effect, for
+        the next episodes (exploration noise, random actions, grasped starts); returns the change as logged ('' when
+        none). Weights that do not say their env steps (0) leave the phase as it is."""
+        w = self.weights.latest
+        if not self._phases or w is None or w.env_steps <= 0:
+            return ""
+        phase = phase_at(self._phases, w.env_steps)
+        if phase == self._phase:
+            return ""
+        self._phase = phase
+        new = settings_at(self._phases, w.env_steps, "actor")
+        eff = {**self._schedule_base, **new}
+        self.exploration = (eff["noise_eps"], eff["random_eps"])
+        if "grasp_start_prob" in keys_used(self._phases):
+            for env in self.envs:
+                set_grasp_start_prob(env, eff["grasp_start_prob"])
+        change = describe_change(self._schedule_settings, new, self._schedule_base)
+        self._schedule_settings = new
+        at = self._phases[phase - 1].at_env_steps if phase else 0
+        self._say(f"schedule: phase {phase} (from {at} env steps) at the run's {w.env_steps} env steps"
+                  + (f": {change}" if change else ": no actor setting changes"))
+        return change
+
     def act(self, obs: np.ndarray, goal: np.ndarray, noise: EpisodeNoise, t: int) -> np.ndarray:
         """explore(pi(o, g)) with step t's pre-drawn noise; uniform random actions until the first weights arrive.
         When every row's action is to be replaced by a uniform one (random_eps ** M of the steps), pi is not computed:
@@ -382,6 +416,7 @@ class ActorProcess:
         acts = np.zeros((m, t_max, s.act_dim), np.float32)
         ret = [0.0] * m
         infos: list[dict] = [{}] * m
+        self.apply_schedule()
         noise = EpisodeNoise(self.rng, t_max, m, s.act_dim, *self.exploration, s.max_action)
         self._refresh_policy()
         version = self.policy.version if self.policy is not None else 0
@@ -571,6 +606,7 @@ class ActorProcess:
             "episodes_resent": self.episodes_resent,
             "messages_resent": self.messages_resent,
             "acks_other": self.acks_other,
+            "schedule_phase": self._phase,
         }
         self._stats_pub.put(Stats("actor", self.ident, values).encode())
 

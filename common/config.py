@@ -19,6 +19,7 @@ import tomli_w
 import tomllib
 
 from common.messages import MAX_ACTOR_ID
+from common.schedule import Phase, ScheduleError, keys_used, parse_schedule
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:
@@ -65,6 +66,14 @@ class RunConfig:
         "may join and publish). Default: a fresh password per role, written to RUN_DIR/zenoh/ (owner-only), and the "
         "run's access control enforced by the hub; RUN_DIR/zenoh.json5 lets its owner join by hand.",
     )
+    schedule: str = _f(
+        "",
+        "Settings that change at given env steps of the run, e.g. '326k: noise_eps=0.1, random_eps=0.1, "
+        "lr_actor=5e-4, lr_critic=5e-4; 400k: grasp_start_prob=0.2' (phases separated by ';'; a phase's settings "
+        "carry into the later ones). Keys: noise_eps, random_eps, grasp_start_prob (actors), lr_actor, lr_critic "
+        "(learner). Each component applies its keys when the run's env steps pass a phase's, resumed or restarted "
+        "runs included, and says so in its log. Empty: the settings never change.",
+    )
     launch_time: float = _f(0.0, "Unix time the job was launched; wall_time_s counts from it (0: from learner start).")
     restart: bool = _f(
         True,
@@ -86,6 +95,14 @@ class RunConfig:
             raise ConfigError("max_restarts / restart_backoff_s: must be >= 0")
         if self.seed < 0:
             raise ConfigError(f"seed: must be >= 0, got {self.seed}")
+        self.phases()
+
+    def phases(self) -> tuple[Phase, ...]:
+        """`schedule` parsed (common.schedule); ConfigError naming the phase and key if malformed."""
+        try:
+            return parse_schedule(self.schedule)
+        except ScheduleError as e:
+            raise ConfigError(str(e)) from None
 
 
 @dataclass
@@ -575,6 +592,17 @@ def _validate_across(cfgs: dict[str, Any]) -> None:
     if actor is not None and env is not None and actor.grasp_start_prob > 0.0 and env.env not in GRASP_START_ENVS:
         raise ConfigError(
             f"grasp_start_prob: only {' and '.join(GRASP_START_ENVS)} start episodes grasped, not {env.env}"
+        )
+    run = cfgs.get("run")
+    used = keys_used(run.phases()) if run is not None else set()
+    if "grasp_start_prob" in used and env is not None and env.env not in GRASP_START_ENVS:
+        raise ConfigError(
+            f"schedule: grasp_start_prob: only {' and '.join(GRASP_START_ENVS)} start episodes grasped, not {env.env}"
+        )
+    if used & {"noise_eps", "random_eps"} and actor is not None and actor.exploration_pairs():
+        raise ConfigError(
+            "schedule: noise_eps / random_eps phases change --noise-eps / --random-eps, which --exploration-by-actor "
+            "replaces: use one or the other"
         )
     learner = cfgs.get("learner")
     if learner is not None and env is not None and learner.synergy and not env.env.startswith(TWO_ARM_ENV_PREFIX):

@@ -38,6 +38,7 @@ MAX_POLICY_VERSION = 2**31 - 1  # 20 broadcasts a second for 3 years; anything a
 MAX_ACTOR_ID = 2**16 - 1
 MAX_SENDER = 2**63 - 1  # an actor process's sender nonce (`new_sender_nonce`): 63 random bits, fresh at each start
 MAX_SEQ = 2**63 - 1
+MAX_ENV_STEPS = 2**53  # a run's env steps (the schedule's phases follow them): far above any run, exact in a float
 MAX_INCARNATION = 2**63 - 1  # a learner incarnation id (`new_incarnation`): 42 bits of milliseconds, 21 random bits
 INCARNATION_RANDOM_BITS = 21
 MAX_ABS_WEIGHT = 1e4  # a trained actor's weights are O(1); 1e4 keeps a 3-layer forward pass far from float32 overflow
@@ -479,6 +480,8 @@ class Weights:
     layers: [(W [out, in], b [out]), ...] of the MLP (ReLU between, tanh at the end, scaled by max_action).
     incarnation: the publishing learner's incarnation id (`new_incarnation`; 0: none, e.g. weights read from a
     checkpoint); policy_version counts within it. Receivers order weights by `order`: (incarnation, policy_version).
+    env_steps: the run's env steps when the weights were published (what actors follow a `--schedule` by; 0 in
+    weights read from a checkpoint and in those of senders that do not set it).
     """
 
     policy_version: int
@@ -491,6 +494,7 @@ class Weights:
     clip_obs: float = 200.0
     clip_range: float = 5.0
     incarnation: int = 0
+    env_steps: int = 0
 
     @property
     def order(self) -> tuple[int, int]:
@@ -511,6 +515,7 @@ class Weights:
                 "max_action": float(self.max_action),
                 "clip_obs": float(self.clip_obs),
                 "clip_range": float(self.clip_range),
+                "env_steps": int(self.env_steps),
             },
         )
 
@@ -557,12 +562,14 @@ class Weights:
     @classmethod
     @_only_message_errors("weights")
     def decode(cls, payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Weights:
-        """Besides structure: incarnation in [0, MAX_INCARNATION], policy_version in [1, MAX_POLICY_VERSION], layer
+        """Besides structure: incarnation in [0, MAX_INCARNATION], policy_version in [1, MAX_POLICY_VERSION], env_steps
+        (absent: 0) in [0, MAX_ENV_STEPS], layer
         values within +-MAX_ABS_WEIGHT, normaliser std > 0, max_action / clip_obs / clip_range finite and > 0 (all
         finite)."""
         o = _decode(payload, "weights", max_bytes)
         incarnation = _int_in(o, "incarnation", 0, MAX_INCARNATION)
         version = _int_in(o, "policy_version", 1, MAX_POLICY_VERSION)
+        env_steps = _int_in(o, "env_steps", 0, MAX_ENV_STEPS) if "env_steps" in o else 0
         raw_layers = _req(o, "layers", list)
         if not raw_layers:
             raise _fail("layers", "shape", "empty")
@@ -597,6 +604,7 @@ class Weights:
             clip_obs=_positive_finite(o, "clip_obs"),
             clip_range=_positive_finite(o, "clip_range"),
             incarnation=incarnation,
+            env_steps=env_steps,
         )
 
 

@@ -104,6 +104,11 @@ def make_adam(params: Iterable[torch.nn.Parameter], lr: float, device: torch.dev
     return torch.optim.Adam(params, lr=lr, fused=device.type == "cuda" or None)
 
 
+def learning_rate(opt) -> float:
+    """The learning rate of an optimiser from `make_adam`."""
+    return float(opt.lr) if isinstance(opt, FusedAdam) else float(opt.param_groups[0]["lr"])
+
+
 def set_learning_rate(opt, lr: float) -> float:
     """Set the learning rate of an optimiser from `make_adam` (FusedAdam, or torch.optim.Adam's every group); returns
     the previous one."""

@@ -50,8 +50,10 @@ from common.policy import NumpyPolicy
 from common.policy_lag import LagSummary
 from common.rejections import Rejections, guarded
 from common.runfiles import read_restarts
+from common.schedule import describe_change, phase_at, settings_at
 from common.threads import keep_freed_heap
 from common.validation import actor_ident
+from learner.adam import set_learning_rate
 from learner.batch_source import BatchSource
 from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
 from learner.ddpg import DDPG
@@ -318,6 +320,9 @@ class Learner:
         self.cadence = Cadence(self.cfg.checkpoint_every, self.cfg.checkpoint_every_s)
         self.lease = VersionLease(self.checkpoints.dir / "policy_version.lease")
         self._resumed_incarnation = 0
+        self._phases = self.run_cfg.phases()  # --schedule: the learning rates' phases (common.schedule)
+        self._phase = 0  # phases applied so far
+        self._lr_settings: dict[str, float] = {}
         if self.cfg.resume:
             self._load(self.run_dir / "checkpoints" / "latest.pt")
         # Above every version a predecessor in this run directory may have published: VersionLease. (Actors follow a
@@ -359,7 +364,26 @@ class Learner:
             clip_obs=self.cfg.clip_obs,
             clip_range=self.cfg.clip_range,
             incarnation=self.incarnation,
+            env_steps=self.env_steps,
         )
+
+    def apply_schedule(self) -> str:
+        """Put the learning rates of the --schedule phase the run is in into effect (at the first call after a
+        phase's env step, a resume included); returns the change as logged ('' when none)."""
+        phase = phase_at(self._phases, self.env_steps)
+        if phase == self._phase:
+            return ""
+        self._phase = phase
+        new = settings_at(self._phases, self.env_steps, "learner")
+        base = {"lr_actor": float(self.cfg.lr_actor), "lr_critic": float(self.cfg.lr_critic)}
+        for key, opt in (("lr_actor", self.agent.actor_opt), ("lr_critic", self.agent.critic_opt)):
+            set_learning_rate(opt, new.get(key, base[key]))
+        change = describe_change(self._lr_settings, new, base)
+        self._lr_settings = new
+        at = self._phases[phase - 1].at_env_steps if phase else 0
+        self._say(f"[learner] schedule: phase {phase} (from {at} env steps) at {self.env_steps} env steps"
+                  + (f": {change}" if change else ": no learner setting changes"))
+        return change
 
     def publish_weights(self) -> Weights:
         self.policy_version += 1
@@ -521,9 +545,11 @@ class Learner:
                 if got is not None:
                     batch, status = got
                     self._take_status(status)
+                    self.apply_schedule()
                     self.train_step(batch)
                 elif self.replay_status_fn is not None:
                     self._take_status(self.replay_status_fn())
+                    self.apply_schedule()
                 now = time.monotonic()
                 self._check_replay(now, notice)
                 if self.cadence.due(self.updates, now):

@@ -11,6 +11,7 @@ desired_goal, info)`` vectorised over leading batch dimensions. Episodes have a 
 from __future__ import annotations
 
 from collections.abc import Callable
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +33,25 @@ def make_env(env_id: str, **options: Any):
 
         return make_fetch_env(env_id, **options)
     raise ValueError(f"env: unknown environment id {env_id!r} (known: {', '.join(FETCH_IDS)}, robosuite:Lift, robosuite:TwoArmLift)")
+
+
+def set_grasp_start_prob(env, prob: float) -> None:
+    """Change the share of grasped starts of an env built with `grasp_start_prob` (a schedule's phase): from the
+    next reset on. ValueError for an env that cannot start grasped."""
+    if not 0.0 <= prob <= 1.0:
+        raise ValueError(f"grasp_start_prob: must be in [0, 1], got {prob}")
+    from common.envs.fetch import FetchGraspStart
+
+    if isinstance(env, FetchGraspStart):
+        env.prob = float(prob)
+        return
+    if type(env).__name__ == "RobosuiteGoalEnv":
+        from common.envs.robosuite import RobosuiteGoalEnv
+
+        if isinstance(env, RobosuiteGoalEnv):
+            env.config = dataclasses.replace(env.config, grasp_start_prob=float(prob))
+            return
+    raise ValueError(f"grasp_start_prob: {type(env).__name__} was not built to start grasped")
 
 
 @dataclass(frozen=True)

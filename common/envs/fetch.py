@@ -29,6 +29,7 @@ def make_fetch_env(env_id: str, **options: Any):
         kwargs["max_episode_steps"] = int(horizon)
     fast_obs = kwargs.pop("fast_obs", True)
     camera = kwargs.pop("render_camera", None)
+    grasp_given = "grasp_start_prob" in kwargs  # given (even 0): the wrapper is built, so a schedule can raise it
     grasp_start_prob = float(kwargs.pop("grasp_start_prob", 0.0))
     if grasp_start_prob and env_id not in GRASP_START_IDS:
         raise ValueError(f"grasp_start_prob: only {', '.join(GRASP_START_IDS)} start episodes grasped, not {env_id}")
@@ -41,7 +42,8 @@ def make_fetch_env(env_id: str, **options: Any):
     if camera:
         set_render_camera(env, camera)
     env = speed_up_fetch(env) if fast_obs else env
-    return FetchGraspStart(env, grasp_start_prob) if grasp_start_prob > 0.0 else env
+    wrap = grasp_start_prob > 0.0 or (grasp_given and env_id in GRASP_START_IDS)
+    return FetchGraspStart(env, grasp_start_prob) if wrap else env
 
 
 GRASP_START_IDS = ("FetchPickAndPlace-v4",)  # Fetch tasks whose object a grasped start can hold

@@ -241,6 +241,21 @@ def test_weights_carry_the_learners_incarnation_and_order_by_it_first():
     assert new.order > old.order
 
 
+def test_weights_carry_the_runs_env_steps_for_the_schedule():
+    from common.messages import MAX_ENV_STEPS
+
+    w = _weights()
+    w.env_steps = 326_000
+    assert Weights.decode(w.encode()).env_steps == 326_000
+    assert Weights.decode(_tamper(w.encode(), env_steps=None)).env_steps == 0  # a sender that does not say: 0
+    assert Weights.decode(_tamper(w.encode(), env_steps=MAX_ENV_STEPS)).env_steps == MAX_ENV_STEPS
+    for bad, reason in (("1", "env_steps.type"), (True, "env_steps.type"), (1.5, "env_steps.type"),
+                        (-1, "env_steps.range"), (MAX_ENV_STEPS + 1, "env_steps.range")):
+        with pytest.raises(MessageError, match="env_steps") as info:
+            Weights.decode(_tamper(w.encode(), env_steps=bad))
+        assert info.value.reason == reason
+
+
 def test_new_incarnations_order_by_start_time_and_never_go_back():
     a = new_incarnation(now_s=1.8e9, rand=(1 << 21) - 1)
     b = new_incarnation(now_s=1.8e9 + 0.001, rand=0)  # one millisecond later, whatever the random bits
