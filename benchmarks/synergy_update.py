@@ -7,7 +7,7 @@ f_joint's Adam step, reward mixing], the DDPG update, target averaging and weigh
 session) fed the same fixed synthetic batches; the estimators are untrained models of the real architecture (4 x 64),
 which cost what trained ones cost. The sides take turns in timed windows, so a shared machine's drift hits them
 alike; medians of the windows. Extra sides: the joint reward with its analytic actor gradient (`--synergy-gradient`)
-and the true-next reward (no f_joint).
+and the true-next reward (no f_joint); and the clipped double Q (`--twin-critics`) without and with the joint reward.
 """
 
 from __future__ import annotations
@@ -32,6 +32,8 @@ SIDES = {  # name: LearnerConfig overrides
     "synergy joint": {"synergy_reward": "joint"},
     "synergy joint + gradient": {"synergy_reward": "joint", "synergy_gradient": True},
     "synergy true-next": {"synergy_reward": "true-next"},
+    "twin critics": {"twin_critics": True},  # no synergy: what --twin-critics costs the plain update
+    "synergy joint + twin critics": {"synergy_reward": "joint", "twin_critics": True},
 }
 
 
@@ -107,7 +109,7 @@ def run(quick: bool = False) -> dict:
         est = str(_estimators(Path(tmp) / "est.pt"))
         try:
             for i, (name, over) in enumerate(SIDES.items()):
-                toml = {"env": {"env": ENV}, "learner": {"synergy": est if over else "", **over}}
+                toml = {"env": {"env": ENV}, "learner": {"synergy": est if "synergy_reward" in over else "", **over}}
                 cfgs = resolve(["run", "env", "zenoh", "replay", "learner"], None, toml)
                 learners[name] = Learner(cfgs, spec, None, session, bench_run_id(NAME) + f"-{i}", Path(tmp) / f"run{i}",
                                          threading.Event())
@@ -128,7 +130,9 @@ def run(quick: bool = False) -> dict:
     res = {n: median(cpu[n]) for n in SIDES}
     base, value = res["without synergy"], res["synergy joint"]
     say(NAME, f"synergy joint {value:.1f} vs without {base:.1f} updates per CPU-second -> ratio {ratio(value, base):.3f} "
-        f"(+ gradient {res['synergy joint + gradient']:.1f}, true-next {res['synergy true-next']:.1f})")
+        f"(+ gradient {res['synergy joint + gradient']:.1f}, true-next {res['synergy true-next']:.1f}); twin critics "
+        f"{res['twin critics']:.1f} -> ratio {ratio(res['twin critics'], base):.3f}, with synergy joint "
+        f"{res['synergy joint + twin critics']:.1f} -> {ratio(res['synergy joint + twin critics'], value):.3f} of joint alone")
     return {
         "value": value,
         "baseline": base,
@@ -137,6 +141,10 @@ def run(quick: bool = False) -> dict:
         "joint_gradient_ratio": ratio(res["synergy joint + gradient"], base),
         "true_next": res["synergy true-next"],
         "true_next_ratio": ratio(res["synergy true-next"], base),
+        "twin_critics": res["twin critics"],
+        "twin_critics_ratio": ratio(res["twin critics"], base),
+        "joint_twin_critics": res["synergy joint + twin critics"],
+        "joint_twin_critics_ratio_to_joint": ratio(res["synergy joint + twin critics"], value),
         "wall": {n: median(wall[n]) for n in SIDES},
         "load": load_note(),
     }

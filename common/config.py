@@ -383,6 +383,12 @@ class LearnerConfig:
     polyak: float = _f(0.95, "Target network averaging: target = polyak * target + (1 - polyak) * online.")
     target_update_every: int = _f(40, "Updates between target-network averaging steps (baselines: one cycle).")
     action_l2: float = _f(1.0, "Weight of the actor's action L2 penalty.")
+    twin_critics: bool = _f(
+        False,
+        "Clipped double Q (TD3's): a second critic, trained on the same TD target, which takes the smaller of the two "
+        "target critics' values; the actor follows the first. Against the critic's overestimation (a Q above what the "
+        "rewards can pay); 0.71 of the plain update's updates per CPU-second (`python -m benchmarks synergy_update`).",
+    )
     clip_obs: float = _f(200.0, "Raw observations and goals are clipped to +-clip_obs.")
     clip_range: float = _f(5.0, "Normalised inputs are clipped to +-clip_range.")
     norm_eps: float = _f(0.01, "Smallest standard deviation of the normaliser.")

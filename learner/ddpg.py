@@ -5,6 +5,7 @@ The math (baselines' HER defaults):
              with rewards in [r_min, r_max]: [-1, 0] for the sparse rewards, so [-1 / (1 - gamma), 0]; a synergy
              bonus raises r_max (learner/synergy.py)
   L_critic = mean((Q(s, a) - y)^2)
+  twin critics (clipped double Q, TD3): Q' = min(Q'_1, Q'_2) in y, and each critic's L_critic; the actor uses Q_1
   L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2) [- mean(bonus(pi(s)))]
   target   = polyak * target + (1 - polyak) * online
 """
@@ -20,7 +21,7 @@ import torch
 from torch import nn
 
 from common.config import LearnerConfig
-from learner.adam import make_adam, set_learning_rate
+from learner.adam import learning_rate, make_adam, set_learning_rate
 from learner.networks import Actor, Critic, resolve_precision
 
 
@@ -55,6 +56,11 @@ def soft_update(target: nn.Module, online: nn.Module, polyak: float) -> None:
         tp.mul_(polyak).add_(p, alpha=1.0 - polyak)
 
 
+def clipped_double_q(q1: torch.Tensor, q2: torch.Tensor | None) -> torch.Tensor:
+    """The smaller of two critics' values, element-wise (TD3's clipped double Q); q1 when there is no second."""
+    return q1 if q2 is None else torch.minimum(q1, q2)
+
+
 @dataclass
 class UpdateResult:
     critic_loss: float
@@ -85,14 +91,32 @@ class DDPG:
             net.compute_dtype = self.compute_dtype
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
-        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
+        # --twin-critics: a second critic of its own initialisation (a copy of the first would learn the same values)
+        self.critic2 = self.critic2_target = None
+        if cfg.twin_critics:
+            self.critic2 = Critic(obs_dim, goal_dim, act_dim, cfg.hidden, cfg.layers, max_action).to(device)
+            self.critic2.compute_dtype = self.compute_dtype
+            self.critic2_target = copy.deepcopy(self.critic2)
+        targets = [self.actor_target, self.critic_target] + ([self.critic2_target] if self.critic2 is not None else [])
+        for p in (p for net in targets for p in net.parameters()):
             p.requires_grad_(False)
         # fused Adam: one kernel per step instead of a Python loop over parameters (about 10% of an update on CPU),
         # called without torch.optim, whose first call imports torch._dynamo (1.7 s of start-up): learner/adam.py.
         self.actor_opt = make_adam(self.actor.parameters(), cfg.lr_actor, device)
         self.critic_opt = make_adam(self.critic.parameters(), cfg.lr_critic, device)
+        self.critic2_opt = make_adam(self.critic2.parameters(), cfg.lr_critic, device) if self.critic2 is not None else None
         # The TD target's clip follows the reward range: [-1/(1-gamma), 0] for the sparse rewards.
         self.clip_return = (reward_range[0] / (1.0 - cfg.gamma), reward_range[1] / (1.0 - cfg.gamma))
+
+    @torch.no_grad()
+    def target(self, rewards: torch.Tensor, next_obs_goal: torch.Tensor) -> torch.Tensor:
+        """The TD target y of a batch: from the target networks (the smaller target critic with --twin-critics),
+        clipped to the return range."""
+        a_next = self.actor_target(next_obs_goal)
+        q_next = self.critic_target(next_obs_goal, a_next)
+        if self.critic2_target is not None:
+            q_next = clipped_double_q(q_next, self.critic2_target(next_obs_goal, a_next))
+        return td_target(rewards, q_next, self.cfg.gamma, self.clip_return)
 
     def update(
         self,
@@ -104,14 +128,17 @@ class DDPG:
     ) -> UpdateResult:
         """One critic and one actor step. `actor_bonus(pi)`, if given, is a per-sample differentiable bonus of the
         actor's action that the actor loss subtracts (its mean)."""
-        with torch.no_grad():
-            q_next = self.critic_target(next_obs_goal, self.actor_target(next_obs_goal))
-            y = td_target(rewards, q_next, self.cfg.gamma, self.clip_return)
+        y = self.target(rewards, next_obs_goal)
         q = self.critic(obs_goal, actions)
         lc = critic_loss(q, y)
         self.critic_opt.zero_grad(set_to_none=True)
         lc.backward()
         self.critic_opt.step()
+        if self.critic2 is not None:
+            lc2 = critic_loss(self.critic2(obs_goal, actions), y)
+            self.critic2_opt.zero_grad(set_to_none=True)
+            lc2.backward()
+            self.critic2_opt.step()
 
         pi = self.actor(obs_goal)
         # The actor's gradient flows through the critic's input only: skip the critic's weight gradients.
@@ -127,6 +154,18 @@ class DDPG:
     def update_targets(self) -> None:
         soft_update(self.actor_target, self.actor, self.cfg.polyak)
         soft_update(self.critic_target, self.critic, self.cfg.polyak)
+        if self.critic2 is not None:
+            soft_update(self.critic2_target, self.critic2, self.cfg.polyak)
+
+    def critic_opts(self) -> list:
+        """The critics' optimisers (one, or two with --twin-critics): what lr_critic sets."""
+        return [self.critic_opt] + ([self.critic2_opt] if self.critic2_opt is not None else [])
+
+    def set_learning_rates(self, lr_actor: float, lr_critic: float) -> tuple[float, float]:
+        """Set the optimisers' learning rates (Adam moments kept); returns the previous (lr_actor, lr_critic)."""
+        old_actor = set_learning_rate(self.actor_opt, lr_actor)
+        old_critic = [set_learning_rate(opt, lr_critic) for opt in self.critic_opts()][0]
+        return old_actor, old_critic
 
     def state_dict(self) -> dict:
         return {
@@ -136,19 +175,34 @@ class DDPG:
             "critic_target": self.critic_target.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
+            **(
+                {"critic2": self.critic2.state_dict(), "critic2_target": self.critic2_target.state_dict(),
+                 "critic2_opt": self.critic2_opt.state_dict()}
+                if self.critic2 is not None else {}
+            ),
         }
 
     def load_state_dict(self, d: dict) -> list[str]:
         """Load a checkpoint's networks and optimiser moments. The learning rates stay this config's (a resumed run
         given another --lr-actor / --lr-critic uses it; the checkpoint's would otherwise come back with the optimiser
-        state). Returns one line per rate that changed, for the log."""
-        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+        state). Returns one line per rate that changed, for the log. ValueError when the checkpoint's critics do not
+        match --twin-critics (one critic where two are configured, or the reverse)."""
+        twin = self.critic2 is not None
+        if twin != ("critic2" in d):
+            raise ValueError(
+                "twin_critics: the checkpoint has " + ("one critic" if twin else "two critics (--twin-critics)")
+                + " and this learner is configured with " + ("two (--twin-critics)" if twin else "one")
+                + ": resume with the setting the run was trained with"
+            )
+        names = ["actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"]
+        for name in names + (["critic2", "critic2_target", "critic2_opt"] if twin else []):
             getattr(self, name).load_state_dict(d[name])
+        old = (learning_rate(self.actor_opt), learning_rate(self.critic_opt))
+        self.set_learning_rates(self.cfg.lr_actor, self.cfg.lr_critic)
         changed = []
-        for opt_name, field in (("actor_opt", "lr_actor"), ("critic_opt", "lr_critic")):
+        for field, was in zip(("lr_actor", "lr_critic"), old, strict=True):
             want = float(getattr(self.cfg, field))
-            old = set_learning_rate(getattr(self, opt_name), want)
-            if old != want:
-                changed.append(f"{field} {old:g} (checkpoint) -> {want:g} (config)")
+            if was != want:
+                changed.append(f"{field} {was:g} (checkpoint) -> {want:g} (config)")
         return changed
 

@@ -53,7 +53,6 @@ from common.runfiles import read_restarts
 from common.schedule import describe_change, phase_at, settings_at
 from common.threads import keep_freed_heap
 from common.validation import actor_ident
-from learner.adam import set_learning_rate
 from learner.batch_source import BatchSource
 from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
 from learner.ddpg import DDPG
@@ -292,6 +291,9 @@ class Learner:
                    f"{self.cfg.synergy_anneal_steps}" if self.cfg.synergy_anneal_steps else ""),
                 flush=True,
             )
+        if self.cfg.twin_critics:
+            print("[learner] twin critics (clipped double Q): the TD target takes the smaller of two target critics",
+                  flush=True)
         # What LearnerConfig.precision resolved to on this machine ("auto" -> bf16 or fp32).
         self.precision = "bf16" if self.agent.compute_dtype == torch.bfloat16 else "fp32"
         self.o_norm = Normalizer(spec.obs_dim, self.cfg.norm_eps, self.cfg.clip_range)
@@ -376,8 +378,7 @@ class Learner:
         self._phase = phase
         new = settings_at(self._phases, self.env_steps, "learner")
         base = {"lr_actor": float(self.cfg.lr_actor), "lr_critic": float(self.cfg.lr_critic)}
-        for key, opt in (("lr_actor", self.agent.actor_opt), ("lr_critic", self.agent.critic_opt)):
-            set_learning_rate(opt, new.get(key, base[key]))
+        self.agent.set_learning_rates(new.get("lr_actor", base["lr_actor"]), new.get("lr_critic", base["lr_critic"]))
         change = describe_change(self._lr_settings, new, base)
         self._lr_settings = new
         at = self._phases[phase - 1].at_env_steps if phase else 0

@@ -10,8 +10,8 @@ desired_goal, info)`` vectorised over leading batch dimensions. Episodes have a 
 
 from __future__ import annotations
 
-from collections.abc import Callable
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 

@@ -136,3 +136,29 @@ def test_annealed_lambda_reaches_the_rewards_and_the_metrics(tmp_path, source):
     # the TD clip follows the lambda in effect: lambda * clip / (1 - gamma) above, then none once annealed away
     assert clips == [pytest.approx((-50.0, 25.0)), pytest.approx((-50.0, 12.5)), pytest.approx((-50.0, 0.0))]
     assert all(b > 0 for b in seen[0][1]) and all(b == 0.0 for b in seen[2][1])
+
+
+def test_twin_critics_with_synergy_train_checkpoint_and_resume(tmp_path, source):
+    """--twin-critics in the learner: both critics trained by train_step (with the synergy reward's mixed rewards),
+    both in the checkpoint and back on resume; a resume without the flag is refused with the field named."""
+    est = str(write_estimators(tmp_path / "est.pt"))
+    run_dir = tmp_path / "run"
+    with open_session(ZenohConfig()) as session:
+        learner = Learner(_cfgs(est, twin_critics=True), SPEC, source, session, "twin", run_dir, threading.Event())
+        try:
+            before = [p.clone() for p in learner.agent.critic2.parameters()]
+            _train(learner, source, 6)
+            assert any(not torch.equal(a, b) for a, b in zip(before, learner.agent.critic2.parameters(), strict=True))
+            learner.save_checkpoint()
+            saved = {k: v.clone() for k, v in learner.agent.critic2.state_dict().items()}
+        finally:
+            learner.close()
+        resumed = Learner(_cfgs(est, twin_critics=True, resume=True), SPEC, source, session, "twin", run_dir,
+                          threading.Event())
+        try:
+            for k, v in resumed.agent.critic2.state_dict().items():
+                torch.testing.assert_close(v, saved[k])
+        finally:
+            resumed.close()
+        with pytest.raises(ValueError, match="twin_critics: the checkpoint has two critics"):
+            Learner(_cfgs(est, resume=True), SPEC, source, session, "twin", run_dir, threading.Event())

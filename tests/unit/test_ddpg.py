@@ -194,3 +194,70 @@ def test_actor_skips_the_policy_only_when_every_row_is_replaced():
         np.testing.assert_array_equal(a, noise.apply(np.zeros((2, 3), np.float32), t))  # same actions either way
     assert len(calls) == int((~noise.pick[:, :, 0].all(axis=1)).sum())
     assert len(calls) < 200
+
+
+# ------------------------------------------------------------------------------------- twin critics (clipped double Q)
+def _constant(critic: Critic, value: float) -> None:
+    """Make a critic output `value` everywhere (last layer: zero weights, bias `value`)."""
+    last = [m for m in critic.net if isinstance(m, nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(value)
+
+
+def test_clipped_double_q_takes_the_smaller_value():
+    from learner.ddpg import clipped_double_q
+
+    q1, q2 = torch.tensor([-1.0, -5.0, 2.0]), torch.tensor([-3.0, -4.0, 2.5])
+    torch.testing.assert_close(clipped_double_q(q1, q2), torch.tensor([-3.0, -5.0, 2.0]))
+    assert clipped_double_q(q1, None) is q1
+
+
+def test_twin_critics_target_takes_the_smaller_target_critic():
+    torch.manual_seed(0)
+    cfg = LearnerConfig(hidden=16, layers=2, gamma=0.9)  # the return clip: [-10, 0]
+    single = DDPG(4, 3, 2, 1.0, cfg, torch.device("cpu"))
+    twin = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=16, layers=2, gamma=0.9, twin_critics=True), torch.device("cpu"))
+    for agent in (single, twin):
+        _constant(agent.critic_target, -4.0)
+    _constant(twin.critic2_target, -8.0)
+    r, nog = -torch.ones(5), torch.randn(5, 7)
+    torch.testing.assert_close(single.target(r, nog), torch.full((5,), -1.0 + 0.9 * -4.0))
+    torch.testing.assert_close(twin.target(r, nog), torch.full((5,), -1.0 + 0.9 * -8.0))
+    _constant(twin.critic2_target, -3.0)  # the larger one now: the first critic's value is taken
+    torch.testing.assert_close(twin.target(r, nog), torch.full((5,), -1.0 + 0.9 * -4.0))
+
+
+def test_twin_critics_train_both_critics_and_no_target_network():
+    torch.manual_seed(0)
+    agent = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2, twin_critics=True), torch.device("cpu"))
+    assert not any(torch.equal(a, b) for a, b in zip(agent.critic.parameters(), agent.critic2.parameters(), strict=True)
+                   if a.dim() == 2)  # initialised apart
+    c2 = [p.clone() for p in agent.critic2.parameters()]
+    t2 = [p.clone() for p in agent.critic2_target.parameters()]
+    first, last = _fit_fixed_batch(agent, updates=100)
+    assert last < 0.2 * first
+    assert all(not p.requires_grad for p in agent.critic2_target.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(c2, agent.critic2.parameters(), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(t2, agent.critic2_target.parameters(), strict=True))
+    agent.update_targets()
+    assert any(not torch.equal(a, b) for a, b in zip(t2, agent.critic2_target.parameters(), strict=True))
+
+
+def test_twin_critics_checkpoint_round_trip_rates_and_mismatch():
+    from learner.adam import learning_rate
+
+    cfg = LearnerConfig(hidden=16, layers=2, twin_critics=True)
+    a = DDPG(4, 3, 2, 1.0, cfg, torch.device("cpu"))
+    _fit_fixed_batch(a, updates=3)
+    b = DDPG(4, 3, 2, 1.0, cfg, torch.device("cpu"))
+    assert b.load_state_dict(a.state_dict()) == []
+    for x, y in zip(a.critic2.parameters(), b.critic2.parameters(), strict=True):
+        torch.testing.assert_close(x, y)
+    assert b.set_learning_rates(5e-4, 2e-4) == (1e-3, 1e-3)
+    assert [learning_rate(o) for o in (b.actor_opt, *b.critic_opts())] == [5e-4, 2e-4, 2e-4]
+    single = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=16, layers=2), torch.device("cpu"))
+    with pytest.raises(ValueError, match="twin_critics: the checkpoint has two critics"):
+        single.load_state_dict(a.state_dict())
+    with pytest.raises(ValueError, match="twin_critics: the checkpoint has one critic"):
+        b.load_state_dict(single.state_dict())
