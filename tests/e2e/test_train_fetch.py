@@ -103,3 +103,21 @@ def test_stop_at_success_ends_the_run_at_the_first_evaluation_that_reaches_it(tm
     out = coop("eval", "--checkpoint", str(run_dir / "checkpoints" / "best_policy.pt"), "--episodes", "5", timeout=120)
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["episodes"] == 5 and result["policy_version"] == kept["policy_version"]
+
+
+def test_a_schedule_changes_the_actors_and_the_learners_settings_at_its_env_steps(tmp_path):
+    """`coop train --schedule`: real processes, FetchPickAndPlace (grasped starts); each phase is applied by the
+    learner (learning rates) and the actor (noise, grasped starts) and said in the log, and config.toml keeps it."""
+    run_dir = tmp_path / "run"
+    schedule = "1000: noise_eps=0.1, random_eps=0.05, lr_actor=5e-4; 2000: grasp_start_prob=0.5, lr_critic=2e-4"
+    proc = coop("train", "--env", "FetchPickAndPlace-v4", "--total-env-steps", "3000", "--eval-every", "3000",
+                "--eval-episodes", "2", "--schedule", schedule, "--run-dir", str(run_dir), "--seed", "1", timeout=400)
+    out = proc.stdout
+    assert "[learner] schedule: phase 1 (from 1000 env steps)" in out and "lr_actor 0.001 -> 0.0005" in out
+    assert "[learner] schedule: phase 2 (from 2000 env steps)" in out and "lr_critic 0.001 -> 0.0002" in out
+    actor_log = (run_dir / "logs" / "actor0.log").read_text()  # the actors' lines go to their own logs
+    assert "[actor 0] schedule: phase 1 (from 1000 env steps)" in actor_log
+    assert "noise_eps 0.2 -> 0.1, random_eps 0.3 -> 0.05" in actor_log
+    assert "[actor 0] schedule: phase 2 (from 2000 env steps)" in actor_log and "grasp_start_prob 0 -> 0.5" in actor_log
+    assert tomllib.loads((run_dir / "config.toml").read_text())["run"]["schedule"] == schedule
+    assert final_row(run_dir)["env_steps"] >= 3000 and processes_mentioning(str(run_dir)) == []
