@@ -1,4 +1,5 @@
-"""Env steps/s per process with random actions: raw robosuite vs the coop-rl goal wrapper, Lift and TwoArmLift.
+"""Env steps/s per process with random actions: raw robosuite vs the coop-rl goal wrapper, Lift and TwoArmLift; and
+the wrapper with robosuite's action limits memoised (the default) against recomputed (robosuite as shipped).
 
 Both sides use the same controller (robosuite 1.5 BASIC composite, OSC_POSITION arms + GRIP grippers), 20 Hz,
 hard_reset=False, no renderer, no camera observations; episodes of the wrapper's default horizon, resets included
@@ -109,6 +110,7 @@ def run(quick: bool = False) -> dict:
     import logging
 
     from common.envs.robosuite import DEFAULT_HORIZON, make_robosuite_env
+    from common.envs.robosuite_setup import memoise_action_limits
 
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     warmup, steps, rounds = (20, 60, 3) if quick else (100, 1000, 3)
@@ -123,11 +125,14 @@ def run(quick: bool = False) -> dict:
         details[f"{task}_make_s"] = round((time.perf_counter() - t0) / 2, 2)
         _time_raw(raw, warmup, horizon, rng)  # warm-up: first steps and numba-compiled helpers
         _time_wrapped(wrapped, warmup, rng)
-        raw_rates, wrapped_rates = [], []
-        for k in range(rounds):  # interleaved, order alternating, so load changes hit both sides alike
+        raw_rates, wrapped_rates, recomputed_rates = [], [], []
+        for k in range(rounds):  # interleaved, order alternating, so load changes hit all sides alike
             if k % 2:
                 wrapped_rates.append(_time_wrapped(wrapped, steps, rng))
+            memoise_action_limits(False)  # robosuite as shipped: raw, and the wrapper without the memo
             raw_rates.append(_time_raw(raw, steps, horizon, rng))
+            recomputed_rates.append(_time_wrapped(wrapped, steps, rng))
+            memoise_action_limits(True)
             if not k % 2:
                 wrapped_rates.append(_time_wrapped(wrapped, steps, rng))
         raw.close()
@@ -140,9 +145,16 @@ def run(quick: bool = False) -> dict:
         details[f"{task}_raw_cpu_steps_per_s"] = round(rc, 1)
         details[f"{task}_wrapped_cpu_steps_per_s"] = round(wc, 1)
         details[f"{task}_cpu_ratio"] = round(wc / rc, 3)
+        m = statistics.median(x[1] for x in recomputed_rates)
+        details[f"{task}_wrapped_recomputed_limits_cpu_steps_per_s"] = round(m, 1)
+        details[f"{task}_memo_cpu_ratio"] = round(wc / m, 3)
         print(
             f"{task:<11} raw robosuite {r:7.1f} steps/s   wrapped {w:7.1f} steps/s   ratio {w / r:.3f}"
             f"   (per CPU-second: raw {rc:.1f}, wrapped {wc:.1f}, ratio {wc / rc:.3f})"
+        )
+        print(
+            f"{task:<11} wrapped, action limits memoised {wc:7.1f} / recomputed (robosuite's own) {m:7.1f}"
+            f" steps per CPU-second   ratio {wc / m:.3f}"
         )
     if not quick:
         default = _time_robosuite_defaults(50)

@@ -36,6 +36,7 @@ from common.envs.robosuite_setup import (
     adjust_lift_start,
     adjust_two_arm_start,
     controller_configs,
+    memoise_action_limits,
     scripted_grasp,
     task_class,
 )
@@ -459,6 +460,8 @@ def make_robosuite_env(
         raise ValueError(f"robosuite: unknown task {task!r} (known: {', '.join(TASKS)})")
     quiet_robosuite_import()
     import robosuite  # noqa: F401  (import here: robosuite logs notices and picks a GL backend at import)
+
+    memoise_action_limits()  # the same limits, computed once per controller (robosuite_setup.py)
 
     robots = list(robots) if robots else list(DEFAULT_ROBOTS[task])
     horizon = int(horizon) if horizon else DEFAULT_HORIZON[task]

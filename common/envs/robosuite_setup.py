@@ -312,3 +312,50 @@ def task_class(task: str) -> type:
         base = {"Lift": Lift, "TwoArmLift": TwoArmLift}[task]
         _TASK_CLASSES[task] = goal_site_class(base, 1 if task == "Lift" else 2)
     return _TASK_CLASSES[task]
+
+
+# robosuite recomputes a composite controller's action limits (concatenating every part controller's input range)
+# each time a robot's `action_dim` or `action_limits` is read: three times per robot per simulation substep, 25
+# substeps per control step at 20 Hz, about 9% of a TwoArmLift step (docs/performance.md, finding 14). The limits
+# come from the controllers' configured input ranges, and robosuite builds a new composite controller at every robot
+# reset, so keeping them on the controller instance returns the same values. Returned read-only, so a caller that
+# wrote into them would fail loudly instead of changing the next step's limits.
+_MEMO_ATTR = "_coop_action_limits"
+_ORIGINAL_LIMITS: dict[type, property] = {}
+
+
+def _memoised(fget: Callable[[Any], tuple[np.ndarray, np.ndarray]], key: str) -> property:
+    def action_limits(self: Any) -> tuple[np.ndarray, np.ndarray]:
+        limits = self.__dict__.get(key)
+        if limits is None:
+            low, high = (np.array(x, dtype=np.float64) for x in fget(self))
+            low.setflags(write=False)
+            high.setflags(write=False)
+            limits = self.__dict__[key] = (low, high)
+        return limits
+
+    return property(action_limits, doc="Action limits, computed once per controller instance (coop-rl).")
+
+
+def _subclasses(cls: type) -> list[type]:
+    out, todo = [], [cls]
+    while todo:
+        c = todo.pop()
+        out.append(c)
+        todo.extend(c.__subclasses__())
+    return out
+
+
+def memoise_action_limits(enable: bool = True) -> None:
+    """Keep each robosuite composite controller's action limits once computed (`enable=False` restores robosuite's
+    own properties; used by the benchmark's baseline and the tests). Applies to every composite controller class
+    loaded so far, each under its own key (a subclass's limits extend its base's through `super()`)."""
+    quiet_robosuite_import()
+    from robosuite.controllers.composite.composite_controller import CompositeController
+
+    for cls in _subclasses(CompositeController):
+        if enable and cls not in _ORIGINAL_LIMITS and isinstance(cls.__dict__.get("action_limits"), property):
+            _ORIGINAL_LIMITS[cls] = cls.__dict__["action_limits"]
+            cls.action_limits = _memoised(_ORIGINAL_LIMITS[cls].fget, f"{_MEMO_ATTR}_{cls.__qualname__}")
+        elif not enable and cls in _ORIGINAL_LIMITS:
+            cls.action_limits = _ORIGINAL_LIMITS.pop(cls)

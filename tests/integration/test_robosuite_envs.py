@@ -288,6 +288,40 @@ def test_seeded_resets_are_reproducible(name, request):
             assert np.array_equal(first[key], copy[key])
 
 
+def test_memoised_action_limits_change_no_step(two):
+    """robosuite's action limits kept per controller (robosuite_setup.memoise_action_limits): the same trajectory,
+    bit for bit, as with robosuite's own recomputing properties; kept read-only and fresh after each reset."""
+    from common.envs.robosuite_setup import memoise_action_limits
+
+    def trajectory():
+        rng = np.random.default_rng(3)
+        obs, _ = two.reset(seed=11)
+        out = [obs["observation"].copy()]
+        for _ in range(25):
+            obs, *_ = two.step(rng.uniform(-1.0, 1.0, two.action_space.shape).astype(np.float32))
+            out.append(obs["observation"].copy())
+        return np.stack(out)
+
+    robots = two.robosuite_env.robots
+    memoised = trajectory()
+    controllers = [r.composite_controller for r in robots]
+    low, high = robots[0].action_limits
+    assert any(k.startswith("_coop_action_limits") for k in vars(controllers[0]))  # the memo was used
+    with pytest.raises(ValueError):
+        low[0] = 5.0  # read-only: nobody can change the next step's limits through it
+    try:
+        memoise_action_limits(False)
+        recomputed = trajectory()
+        assert not any(k.startswith("_coop_action_limits") for k in vars(robots[0].composite_controller))
+        assert robots[0].action_limits[0].flags.writeable  # robosuite's own property again
+    finally:
+        memoise_action_limits(True)
+    assert np.array_equal(memoised, recomputed)
+    assert np.array_equal(np.concatenate([r.action_limits[1] for r in robots]), np.ones(two.action_space.shape))
+    two.reset(seed=12)
+    assert all(r.composite_controller is not c for r, c in zip(robots, controllers, strict=True))  # new per reset
+
+
 @pytest.mark.parametrize("name", ["lift", "two"])
 def test_gymnasium_check_env(name, request):
     from gymnasium.utils.env_checker import check_env
