@@ -62,9 +62,17 @@ def test_learner_and_actor_follow_the_schedule_by_the_runs_env_steps(zenoh_pair,
             learner.env_steps_offset = env_steps - learner._replay_seen
             learner.apply_schedule()
 
+            published: set = set()
+
             def arrived() -> bool:
-                w = learner.publish_weights()  # until the actor's subscriber is matched
-                return actor.weights.latest is not None and actor.weights.latest.order == w.order
+                """True once the actor holds any of the weights published here (all say `env_steps`); else publish
+                once more (until the actor's subscriber is matched). Comparing with only the newest would race its
+                delivery, as each poll publishes a newer one."""
+                latest = actor.weights.latest
+                if latest is not None and latest.order in published:
+                    return True
+                published.add(learner.publish_weights().order)
+                return False
 
             wait_until(arrived, timeout=30, interval=0.1, what=f"weights at {env_steps} env steps at the actor")
 
