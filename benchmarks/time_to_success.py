@@ -179,14 +179,15 @@ def push_seed(seed: int, recipe: Path, budget: int = PUSH_BUDGET) -> dict:
     flags = ["--config", str(recipe), "--env", FETCH_PUSH, "--seed", str(seed), "--total-env-steps", str(budget),
              "--eval-every", str(PUSH_EVAL_EVERY), "--eval-episodes", str(EVAL_EPISODES), "--log-every-s", "30",
              "--stop-at-success", "0.9"]  # nothing after 90% is measured: the next seed starts sooner
-    tr = run_coop_train(flags, 4 * 3600.0, NAME)
+    tr = run_coop_train(flags, 4 * 3600.0, NAME, keep_dir=True)  # kept: each seed's curve is worth a look
     offset = tr.launch_offset_s if tr.launch_offset_s == tr.launch_offset_s else 0.0
-    out = {"seed": seed, "recipe": str(recipe), "rc": tr.rc}
+    out = {"seed": seed, "recipe": str(recipe), "rc": tr.rc, "run_dir": str(tr.run_dir)}
     for thr in (0.5, 0.9):
         wall, steps = time_to_threshold(tr.rows, thr)
         out[f"wall_{int(thr * 100)}_s"], out[f"env_steps_{int(thr * 100)}"] = wall + offset, steps
     say(NAME, f"{recipe.name} seed {seed}: 50% at {out['wall_50_s'] / 60:.1f} min / {out['env_steps_50']:.0f} env "
-              f"steps, 90% at {out['wall_90_s'] / 60:.1f} min / {out['env_steps_90']:.0f} env steps")
+              f"steps, 90% at {out['wall_90_s'] / 60:.1f} min / {out['env_steps_90']:.0f} env steps "
+              f"(run directory kept: {tr.run_dir})")
     return out
 
 
