@@ -367,6 +367,8 @@ class ReplayConfig:
 SNAPSHOT_MODES = ("auto", "on", "off")  # ReplayConfig.snapshot
 PRECISIONS = ("fp32", "bf16", "auto")  # LearnerConfig.precision; learner.networks.resolve_precision maps them
 SYNERGY_REWARDS = ("joint", "true-next")  # LearnerConfig.synergy_reward (learner/synergy.py)
+NORMALIZER_SOURCES = ("batches", "episodes")  # LearnerConfig.normalizer_source
+NORM_ROWS_PER_REPLY = 16384  # normaliser rows a learner with normalizer_source 'episodes' asks each reply for
 TWO_ARM_ENV_PREFIX = "robosuite:TwoArm"  # environments the synergy reward applies to
 
 
@@ -392,6 +394,12 @@ class LearnerConfig:
     clip_obs: float = _f(200.0, "Raw observations and goals are clipped to +-clip_obs.")
     clip_range: float = _f(5.0, "Normalised inputs are clipped to +-clip_range.")
     norm_eps: float = _f(0.01, "Smallest standard deviation of the normaliser.")
+    normalizer_source: str = _f(
+        "batches",
+        "What the observation/goal normaliser learns from: 'batches' (every training batch, so old data counts "
+        "~ln(N/n) times more than new) or 'episodes' (the reference's: T x E HER-relabelled transitions of each new "
+        "batch of E episodes, drawn by the replay server and sent with the batch replies, so each counts about once).",
+    )
     publish_every: int = _f(20, "Updates between weight broadcasts.")
     device: str = _f("cpu", "Torch device: cpu, cuda or auto.")
     torch_threads: int = _f(1, "Torch intra-op threads (leave cores to the actors).")
@@ -440,6 +448,10 @@ class LearnerConfig:
     )
     synergy_anneal_steps: int = _f(0, "Synergy: env steps over which lambda goes to 0 (0: lambda constant).")
 
+    def norm_rows_per_reply(self) -> int:
+        """What this learner's batch source asks each reply for in normaliser rows (0: none)."""
+        return NORM_ROWS_PER_REPLY if self.normalizer_source == "episodes" else 0
+
     def validate(self) -> None:
         _positive(self, "hidden", "layers", "batch_size", "target_update_every", "publish_every", "prefetch")
         _positive(self, "torch_threads", "checkpoint_every", "checkpoint_every_s", "keep_checkpoints")
@@ -453,6 +465,10 @@ class LearnerConfig:
             raise ConfigError(f"precision: must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.device not in ("cpu", "cuda", "auto") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device: must be cpu, cuda or auto, got {self.device!r}")
+        if self.normalizer_source not in NORMALIZER_SOURCES:
+            raise ConfigError(
+                f"normalizer_source: must be one of {', '.join(NORMALIZER_SOURCES)}, got {self.normalizer_source!r}"
+            )
         if self.synergy_reward not in SYNERGY_REWARDS:
             raise ConfigError(f"synergy_reward: must be one of {', '.join(SYNERGY_REWARDS)}, got {self.synergy_reward!r}")
         if not self.synergy_weight >= 0.0:

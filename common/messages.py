@@ -342,23 +342,34 @@ class Ack:
 
 
 # -------------------------------------------------------------------------------------------------------- batches
+MAX_NORM_ROWS = 65536  # normaliser rows one reply may carry (a request asking more is refused)
+
+
 @dataclass
 class BatchRequest:
     batch_size: int
     n_batches: int
+    # Up to this many of the normaliser rows of newly inserted episodes (`Batches.norm_obs`) with the reply; 0 (the
+    # default, and absent on the wire): none. Asked by a learner whose normaliser follows new episodes.
+    norm_rows: int = 0
 
     def encode(self) -> bytes:
-        return _encode("batch_request", {"batch_size": self.batch_size, "n_batches": self.n_batches})
+        body = {"batch_size": self.batch_size, "n_batches": self.n_batches}
+        if self.norm_rows:
+            body["norm_rows"] = self.norm_rows
+        return _encode("batch_request", body)
 
     @classmethod
     @_only_message_errors("batch_request")
     def decode(cls, payload: bytes, max_batch: int = 65536, max_batches: int = 64) -> BatchRequest:
         """`max_batch` and `max_batches` are the run's limits (the replay server passes its config's)."""
         o = _decode(payload, "batch_request", 4096)
-        return cls(_int_in(o, "batch_size", 1, max_batch), _int_in(o, "n_batches", 1, max_batches))
+        norm_rows = _int_in(o, "norm_rows", 0, MAX_NORM_ROWS) if "norm_rows" in o else 0
+        return cls(_int_in(o, "batch_size", 1, max_batch), _int_in(o, "n_batches", 1, max_batches), norm_rows)
 
 
 BATCH_FIELDS = ("obs", "goal", "actions", "rewards", "next_obs")
+NORM_FIELDS = ("norm_obs", "norm_goal")  # Batches' optional normaliser rows
 
 
 @dataclass
@@ -435,9 +446,16 @@ class Batches:
     rewards: np.ndarray
     next_obs: np.ndarray
     status: ReplayStatus = field(default_factory=ReplayStatus)
+    # Normaliser rows (asked with BatchRequest.norm_rows): obs [n, obs_dim] and HER-relabelled goal [n, goal_dim] of
+    # transitions drawn from the episodes inserted since the previous reply that carried some; None: not asked.
+    norm_obs: np.ndarray | None = None
+    norm_goal: np.ndarray | None = None
 
     def encode(self) -> bytes:
         body = {k: pack_array(np.asarray(getattr(self, k), dtype=np.float32)) for k in BATCH_FIELDS}
+        if self.norm_obs is not None:
+            for k in NORM_FIELDS:
+                body[k] = pack_array(np.asarray(getattr(self, k), dtype=np.float32))
         return _encode("batches", {**body, "status": self.status.to_dict()})
 
     @classmethod
@@ -453,7 +471,17 @@ class Batches:
                 raise _fail(k, "shape", f"shape {arr[k].shape} does not match rewards {lead}")
         if arr["obs"].shape[2] != arr["next_obs"].shape[2]:
             raise _fail("next_obs", "shape", f"shape {arr['next_obs'].shape} does not match obs {arr['obs'].shape}")
+        if ("norm_obs" in o) != ("norm_goal" in o):
+            raise _fail("norm_obs", "missing", "norm_obs and norm_goal come together")
+        if "norm_obs" in o:
+            for k, like in zip(NORM_FIELDS, ("obs", "goal"), strict=True):
+                arr[k] = unpack_array(o.get(k), k, dtype="<f4")
+                if arr[k].ndim != 2 or arr[k].shape[1] != arr[like].shape[2]:
+                    raise _fail(k, "shape", f"shape {arr[k].shape}, expected [rows, {arr[like].shape[2]}]")
+            if arr["norm_obs"].shape[0] != arr["norm_goal"].shape[0]:
+                raise _fail("norm_goal", "shape", f"{arr['norm_goal'].shape[0]} rows, norm_obs has {arr['norm_obs'].shape[0]}")
         return cls(**arr, status=ReplayStatus.from_dict(o.get("status")))
+
 
 
 # -------------------------------------------------------------------------------------------------------- weights

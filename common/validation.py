@@ -131,6 +131,11 @@ def check_batches(b: Batches, spec: EnvSpec, batch_size: int, n_batches: int, ma
     for name in ("obs", "goal", "next_obs", "rewards"):
         _within(getattr(b, name), max_abs_value, name, "max_abs_value")
     _within(b.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
+    if b.norm_obs is not None:  # normaliser rows: this run's dimensions (the decoder has checked they pair up)
+        _dims({"norm_obs": b.norm_obs, "norm_goal": b.norm_goal},
+              {"norm_obs": (len(b.norm_obs), spec.obs_dim), "norm_goal": (len(b.norm_goal), spec.goal_dim)})
+        for name in ("norm_obs", "norm_goal"):
+            _within(getattr(b, name), max_abs_value, name, "max_abs_value")
 
 
 def check_incarnation(incarnation: int, now_s: float | None = None) -> None:

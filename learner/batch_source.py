@@ -14,7 +14,7 @@ from typing import Protocol
 import zenoh
 
 from common.envs import EnvSpec
-from common.messages import BATCH_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
+from common.messages import BATCH_FIELDS, NORM_FIELDS, Batches, BatchRequest, MessageError, ReplayStatus, key_sample
 from common.policy_lag import LagSummary
 from common.rejections import Rejections
 from common.transport import via_shared_memory
@@ -30,29 +30,35 @@ class BatchSource(Protocol):
 
 
 def _split(batches: Batches) -> list[tuple[Batch, ReplayStatus]]:
-    """A reply's batches, one by one, each with the reply's status; the reply's policy-lag window goes with the first
-    only, so that a learner folding every status it trains on counts each window once."""
+    """A reply's batches, one by one, each with the reply's status; the reply's policy-lag window and its normaliser
+    rows (`norm_obs`, `norm_goal`, when asked for) go with the first only, so that a learner folding every status it
+    trains on counts each window once, and each row once."""
     n = batches.rewards.shape[0]
     rest = batches.status.with_lag(LagSummary()) if n > 1 else batches.status
-    return [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status if i == 0 else rest) for i in range(n)]
+    parts = [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status if i == 0 else rest) for i in range(n)]
+    if batches.norm_obs is not None and n:
+        parts[0][0].update({k: getattr(batches, k) for k in NORM_FIELDS})
+    return parts
 
 
 class Sampler(Protocol):
     """What the in-process source needs of a replay service (`replay_server.service.ReplayService` is one)."""
 
-    def sample(self, batch_size: int, n_batches: int, timeout: float) -> Batches | None: ...
+    def sample(self, batch_size: int, n_batches: int, timeout: float, norm_rows: int = 0) -> Batches | None: ...
 
 
 class InProcessBatchSource:
     """Samples straight from a `ReplayService` in the same process (two-process mode, tests, baselines); the
-    learner reaches it only through the `Sampler` protocol, so learner/ does not import replay_server/."""
+    learner reaches it only through the `Sampler` protocol, so learner/ does not import replay_server/. With
+    `norm_rows` > 0 each batch also brings up to that many normaliser rows of new episodes (keys norm_obs, norm_goal)."""
 
-    def __init__(self, service: Sampler, batch_size: int) -> None:
+    def __init__(self, service: Sampler, batch_size: int, norm_rows: int = 0) -> None:
         self.service = service
         self.batch_size = batch_size
+        self.norm_rows = norm_rows
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
-        b = self.service.sample(self.batch_size, 1, timeout=timeout)
+        b = self.service.sample(self.batch_size, 1, timeout=timeout, norm_rows=self.norm_rows)
         return None if b is None else _split(b)[0]
 
     def rng_state(self) -> dict | None:
@@ -73,19 +79,21 @@ class ZenohBatchSource:
     """Keeps `prefetch` requests in flight to the replay server's queryable, so an update never waits on a round
     trip; decoded batches wait in a bounded queue. A prefetch thread never dies of a reply: whatever is wrong with one
     (undecodable, invalid, an error of ours handling it) is counted by reason in `rejections` and the thread asks
-    again."""
+    again. With `norm_rows` > 0 each reply also asks for up to that many normaliser rows of new episodes (they come
+    with the reply's first batch, keys norm_obs and norm_goal)."""
 
     def __init__(
         self, session: zenoh.Session, run_id: str, batch_size: int, batches_per_reply: int = 2, prefetch: int = 2,
         query_timeout_s: float = 5.0, rejections: Rejections | None = None, spec: EnvSpec | None = None,
-        max_abs_value: float = 1e4,
+        max_abs_value: float = 1e4, norm_rows: int = 0,
     ) -> None:
         self.session = session
         # With `spec`, every reply is validated against the run (`common.validation.check_batches`).
         self.spec, self.max_abs_value = spec, max_abs_value
         self.batch_size, self.batches_per_reply = batch_size, batches_per_reply
         self.key = key_sample(run_id)
-        self.request = BatchRequest(batch_size, batches_per_reply).encode()
+        self.norm_rows = norm_rows
+        self.request = BatchRequest(batch_size, batches_per_reply, norm_rows).encode()
         self.query_timeout_s = query_timeout_s
         self._ready: queue.Queue = queue.Queue(maxsize=max(2, prefetch * batches_per_reply))
         self._stop = threading.Event()

@@ -5,7 +5,7 @@ Call loop::
     publish weights (version 1 of a new incarnation; the newest weights also answer queries on weights/latest)
     until the replay server reports total_env_steps:
         batch = source.next_batch()        # prefetched, never a round trip
-        update normaliser from the batch; [synergy: r_int with f_joint, f_joint's step, r += lambda * bonus]
+        update normaliser from the batch (or from the new episodes' rows it brings); [synergy: r_int with f_joint, f_joint's step, r += lambda * bonus]
         one DDPG update
         every target_update_every updates: average the target networks
         every publish_every updates: publish Weights (actor + normaliser statistics, policy_version += 1)
@@ -298,6 +298,10 @@ class Learner:
         self.precision = "bf16" if self.agent.compute_dtype == torch.bfloat16 else "fp32"
         self.o_norm = Normalizer(spec.obs_dim, self.cfg.norm_eps, self.cfg.clip_range)
         self.g_norm = Normalizer(spec.goal_dim, self.cfg.norm_eps, self.cfg.clip_range)
+        self.norm_from_episodes = self.cfg.normalizer_source == "episodes"
+        if self.norm_from_episodes and getattr(source, "norm_rows", 0) <= 0:
+            raise ValueError("normalizer_source 'episodes': the batch source must ask for normaliser rows "
+                             "(norm_rows=LearnerConfig.norm_rows_per_reply())")
         self.updates = 0
         self.policy_version = 0
         self.status = ReplayStatus()
@@ -426,8 +430,13 @@ class Learner:
 
     def train_step(self, batch: dict) -> None:
         c = self.cfg.clip_obs
-        self.o_norm.update(np.clip(batch["obs"], -c, c))
-        self.g_norm.update(np.clip(batch["goal"], -c, c))
+        if self.norm_from_episodes:  # the new episodes' rows that came with this batch (none: nothing new)
+            if "norm_obs" in batch and len(batch["norm_obs"]):
+                self.o_norm.update(np.clip(batch["norm_obs"], -c, c))
+                self.g_norm.update(np.clip(batch["norm_goal"], -c, c))
+        else:
+            self.o_norm.update(np.clip(batch["obs"], -c, c))
+            self.g_norm.update(np.clip(batch["goal"], -c, c))
         dev = self.device
         og = torch.from_numpy(self._inputs(batch["obs"], batch["goal"])).to(dev)
         nog = torch.from_numpy(self._inputs(batch["next_obs"], batch["goal"])).to(dev)

@@ -3,6 +3,11 @@
 For a sampled transition at step t of an episode of length T, with probability future_p = 1 - 1 / (1 + replay_k) the
 desired goal is replaced by the achieved goal at a uniformly chosen step in (t, T] of the same episode, and the reward
 is recomputed with the environment's reward on (achieved_goal[t + 1], goal).
+
+`her_normalizer_rows` draws the same way from newly inserted episodes only, for the learner's normaliser when it
+follows the reference (baselines' `_update_normalizer`: T x episodes relabelled transitions of each new batch of
+episodes, so each transition counts about once), instead of every training batch (which counts old data ~ln(N/n)
+times more than new).
 """
 
 from __future__ import annotations
@@ -47,16 +52,8 @@ def sample_her_batch(
 ) -> HerBatch:
     """Sample `batch_size` transitions uniformly from the first `n_episodes` episodes of the storage arrays
     (obs [E, T+1, o], achieved_goal [E, T+1, g], desired_goal [E, T, g], actions [E, T, a]) with HER relabelling."""
-    if n_episodes < 1:
-        raise ValueError("n_episodes: nothing to sample from")
-    horizon = actions.shape[1]
-    ep = rng.integers(0, n_episodes, size=batch_size)
-    t = rng.integers(0, horizon, size=batch_size)
-    relabel = rng.random(batch_size) < future_p(replay_k)
-    # future_t uniform in {t+1, ..., T}: floor(u * (T - t)) is uniform in {0, ..., T - t - 1}.
-    future_t = t + 1 + (rng.random(batch_size) * (horizon - t)).astype(np.int64)
-    goal = desired_goal[ep, t].copy()
-    goal[relabel] = achieved_goal[ep[relabel], future_t[relabel]]
+    ep, t, relabel, future_t = _her_indices(n_episodes, actions.shape[1], batch_size, replay_k, rng)
+    goal = _her_goals(achieved_goal, desired_goal, ep, t, relabel, future_t)
     next_ag = achieved_goal[ep, t + 1]
     rewards = reward_fn(next_ag, goal).astype(np.float32)
     return HerBatch(
@@ -70,3 +67,34 @@ def sample_her_batch(
         t=t,
         future_t=np.where(relabel, future_t, -1),
     )
+
+
+def _her_indices(
+    n_episodes: int, horizon: int, n: int, replay_k: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(episode, t, relabelled?, future t) of `n` uniform draws: future_t uniform in {t+1, ..., T}."""
+    if n_episodes < 1:
+        raise ValueError("n_episodes: nothing to sample from")
+    ep = rng.integers(0, n_episodes, size=n)
+    t = rng.integers(0, horizon, size=n)
+    relabel = rng.random(n) < future_p(replay_k)
+    # floor(u * (T - t)) is uniform in {0, ..., T - t - 1}.
+    future_t = t + 1 + (rng.random(n) * (horizon - t)).astype(np.int64)
+    return ep, t, relabel, future_t
+
+
+def _her_goals(achieved_goal, desired_goal, ep, t, relabel, future_t) -> np.ndarray:
+    goal = desired_goal[ep, t].copy()
+    goal[relabel] = achieved_goal[ep[relabel], future_t[relabel]]
+    return goal
+
+
+def her_normalizer_rows(
+    obs: np.ndarray, achieved_goal: np.ndarray, desired_goal: np.ndarray, replay_k: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(obs [n, o], goal [n, g]) of n = E x T transitions drawn from these E episodes (obs [E, T+1, o], achieved_goal
+    [E, T+1, g], desired_goal [E, T, g]) with HER's relabelling: what the reference feeds its normaliser per new
+    batch of episodes (the obs at t, the goal after relabelling)."""
+    n_episodes, horizon = desired_goal.shape[0], desired_goal.shape[1]
+    ep, t, relabel, future_t = _her_indices(n_episodes, horizon, n_episodes * horizon, replay_k, rng)
+    return obs[ep, t], _her_goals(achieved_goal, desired_goal, ep, t, relabel, future_t)

@@ -136,7 +136,7 @@ class ReplayServer:
             self.rejections.error("batch_request", e)
             query.reply_err(f"bad request: {e}")
             return
-        batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S)
+        batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S, norm_rows=req.norm_rows)
         if batches is None:
             query.reply_err("wait")
         else:

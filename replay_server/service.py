@@ -21,10 +21,13 @@ from common.rejections import Rejections
 from common.validation import check_episodes
 from replay_server.buffer import EpisodeBuffer
 from replay_server.dedup import Arrival, SenderTable
-from replay_server.her import RewardFn
+from replay_server.her import RewardFn, her_normalizer_rows
 from replay_server.rate_limiter import RateLimiter
 
 SNAPSHOT_CHUNK_EPISODES = 256  # episodes copied per hold of the insert lock during a snapshot
+# Normaliser rows of new episodes kept for the learner to take (`sample(norm_rows=...)`): 65,536 rows are 7 MB of
+# FetchPush and ~30 s of inserts at 2,000 transitions/s; the oldest beyond it are dropped (counted).
+NORM_ROWS_KEPT = 65536
 
 
 class ReplayService:
@@ -73,6 +76,13 @@ class ReplayService:
         self.episode_gaps = 0
         self.started = time.monotonic()
         self._rate_base = (0, 0)  # (inserted, samples) when this server started: restored counts are not its rate
+        # Normaliser rows (`her_normalizer_rows`) of each insert, oldest first, until a reply takes them; their own
+        # RNG, so that the training batches' draws do not depend on whether anyone asks for them.
+        self._norm_rows: deque = deque()
+        self._norm_pending = 0
+        self._norm_rng = np.random.default_rng([seed, 0x4E4F524D])
+        self.norm_rows_dropped = 0
+        self.norm_rows_sent = 0
 
     # ------------------------------------------------------------------ inserting
     def insert(self, eps: Episodes) -> None:
@@ -88,9 +98,37 @@ class ReplayService:
             self._success.extend(float(s) for s in eps.success)
             self._returns.extend(float(r) for r in eps.ep_return)
             self._note_lag_locked(eps)
+            self._keep_norm_rows_locked(eps)
             self._cond.notify_all()
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
+
+    def _keep_norm_rows_locked(self, eps: Episodes) -> None:
+        rows = her_normalizer_rows(eps.obs, eps.achieved_goal, eps.desired_goal, self.cfg.replay_k, self._norm_rng)
+        self._norm_rows.append(rows)
+        self._norm_pending += len(rows[0])
+        while self._norm_pending > NORM_ROWS_KEPT:  # nobody took them in time: keep the newest
+            old = self._norm_rows.popleft()
+            self._norm_pending -= len(old[0])
+            self.norm_rows_dropped += len(old[0])
+
+    def _take_norm_rows_locked(self, limit: int) -> tuple[np.ndarray, np.ndarray]:
+        """Up to `limit` pending normaliser rows, oldest first (a part-taken insert keeps its rest for the next)."""
+        obs, goal, n = [], [], 0
+        while self._norm_rows and n < limit:
+            o, g = self._norm_rows.popleft()
+            if n + len(o) > limit:
+                k = limit - n
+                self._norm_rows.appendleft((o[k:], g[k:]))
+                o, g = o[:k], g[:k]
+            obs.append(o)
+            goal.append(g)
+            n += len(o)
+        self._norm_pending -= n
+        self.norm_rows_sent += n
+        if not obs:
+            return (np.zeros((0, self.spec.obs_dim), np.float32), np.zeros((0, self.spec.goal_dim), np.float32))
+        return np.concatenate(obs), np.concatenate(goal)
 
     def _note_lag_locked(self, eps: Episodes) -> None:
         lag = episode_lag(self.learner_version, eps.policy_version)
@@ -177,8 +215,10 @@ class ReplayService:
         return self.rejections.last
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, batch_size: int, n_batches: int = 1, timeout: float = 1.0) -> Batches | None:
-        """Up to `timeout` seconds for the rate limiter to allow `n_batches` x `batch_size` samples; None if not."""
+    def sample(self, batch_size: int, n_batches: int = 1, timeout: float = 1.0, norm_rows: int = 0) -> Batches | None:
+        """Up to `timeout` seconds for the rate limiter to allow `n_batches` x `batch_size` samples; None if not. With
+        `norm_rows` > 0 the reply also carries up to that many normaliser rows of the episodes inserted since they
+        were last taken (`Batches.norm_obs`, `norm_goal`; possibly none)."""
         n = batch_size * n_batches
         deadline = time.monotonic() + timeout
         with self._cond:
@@ -192,6 +232,7 @@ class ReplayService:
             parts = [self.buffer.sample(batch_size, self.cfg.replay_k, self.reward_fn, self._rng) for _ in range(n_batches)]
             self.samples += n
             status = self._status_locked().with_lag(self._lag_window.take())  # each reply hands out the window once
+            norm_obs, norm_goal = self._take_norm_rows_locked(norm_rows) if norm_rows > 0 else (None, None)
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
         return Batches(
@@ -201,6 +242,8 @@ class ReplayService:
             rewards=np.stack([p.rewards for p in parts]),
             next_obs=np.stack([p.next_obs for p in parts]),
             status=status,
+            norm_obs=norm_obs,
+            norm_goal=norm_goal,
         )
 
     # ------------------------------------------------------------------ status
@@ -344,6 +387,8 @@ class ReplayService:
             "episodes_duplicate": self.episodes_duplicate,
             "episode_gaps": self.episode_gaps,
             "senders": len(self.senders),
+            "norm_rows_sent": self.norm_rows_sent,
+            "norm_rows_dropped": self.norm_rows_dropped,
             **self._recent_lag_values(),
             **self.rejections.stats_values(),
             "mean_return": float(np.mean(self._returns)) if self._returns else float("nan"),

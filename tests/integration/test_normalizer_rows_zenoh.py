@@ -1,0 +1,98 @@
+"""The normaliser that follows new episodes (`--normalizer-source episodes`), end to end over real Zenoh on loopback:
+a replay server draws one HER row per inserted transition, the learner's Zenoh batch source asks for them with its
+batches, and a real learner folds each exactly once (its normaliser counts the run's transitions, not its samples)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from common.config import ReplayConfig, resolve
+from learner.batch_source import InProcessBatchSource, ZenohBatchSource
+from learner.learner import Learner
+from replay_server.server import ReplayServer
+from replay_server.service import ReplayService
+from tests.conftest import make_episodes, wait_until
+
+RUN = "ntest"
+
+
+def _cfgs(source: str):
+    toml = {
+        "run": {"total_env_steps": 10_000, "eval_process": False},
+        "env": {"env": "FetchReach-v4"},
+        "replay": {"min_size_to_sample": 1, "samples_per_insert": 0.0, "max_abs_value": 1e6},
+        "learner": {"hidden": 16, "batch_size": 32, "normalizer_source": source},
+    }
+    return resolve(["run", "env", "zenoh", "actor", "replay", "learner"], None, toml)
+
+
+def _episodes(spec, n, seed):
+    return make_episodes(n, spec.horizon, spec.obs_dim, spec.goal_dim, spec.act_dim, seed=seed)
+
+
+def test_a_learner_folds_each_new_transition_once_over_zenoh(zenoh_pair, fetch, tmp_path):
+    hub, other, _ = zenoh_pair
+    spec, rfn = fetch
+    cfgs = _cfgs("episodes")
+    svc = ReplayService(spec, cfgs["replay"], rfn)
+    server = ReplayServer(hub, RUN, svc, stats_every_s=0.2)
+    lc = cfgs["learner"]
+    source = ZenohBatchSource(other, RUN, lc.batch_size, 2, 2, spec=spec, max_abs_value=1e6,
+                              norm_rows=lc.norm_rows_per_reply())
+    learner = Learner(cfgs, spec, source, other, RUN, tmp_path / "run", threading.Event())
+    try:
+        inserted = []
+        for seed in range(3):  # three inserts, each trained on before the next: rows come as the episodes do
+            eps = _episodes(spec, 2, seed)
+            eps.obs += 5.0 * (seed + 1)  # each insert's own level: the mean below is these episodes' and no others'
+            inserted.append(eps)
+            svc.insert(eps)
+            want = sum(e.n for e in inserted) * spec.horizon
+
+            def trained_on_all(want=want) -> bool:
+                got = source.next_batch(timeout=1.0)
+                if got is not None:
+                    learner.train_step(got[0])
+                return learner.o_norm.count >= want
+
+            wait_until(trained_on_all, 20.0, what=f"the normaliser to take in {want} transitions")
+            assert learner.o_norm.count == want  # each transition once, however many batches were trained on
+        assert learner.updates * lc.batch_size > learner.o_norm.count  # (batches alone would have counted these)
+        # the rows are these episodes' own observations: the normaliser's mean is theirs (obs at t < T)
+        obs = np.concatenate([e.obs[:, :-1] for e in inserted]).reshape(-1, spec.obs_dim)
+        np.testing.assert_allclose(learner.o_norm.mean, obs.mean(0), atol=0.35)
+        assert svc.stats_values()["norm_rows_sent"] == learner.o_norm.count
+        assert source.bad_replies == 0
+    finally:
+        learner.close()
+        source.close()
+        server.close()
+
+
+def test_the_default_normaliser_counts_every_training_sample(zenoh_pair, fetch, tmp_path):
+    hub, _, _ = zenoh_pair
+    spec, rfn = fetch
+    cfgs = _cfgs("batches")
+    svc = ReplayService(spec, cfgs["replay"], rfn)
+    svc.insert(_episodes(spec, 2, 0))
+    source = InProcessBatchSource(svc, 32)
+    learner = Learner(cfgs, spec, source, hub, RUN, tmp_path / "run", threading.Event())
+    try:
+        for _ in range(5):
+            learner.train_step(source.next_batch(1.0)[0])
+        assert learner.o_norm.count == 5 * 32
+        assert svc.stats_values()["norm_rows_sent"] == 0
+    finally:
+        learner.close()
+
+
+def test_a_learner_following_episodes_refuses_a_source_that_does_not_ask_for_rows(zenoh_pair, fetch, tmp_path):
+    hub, _, _ = zenoh_pair
+    spec, rfn = fetch
+    cfgs = _cfgs("episodes")
+    svc = ReplayService(spec, ReplayConfig(min_size_to_sample=1), rfn)
+    with pytest.raises(ValueError, match="normalizer_source"):
+        Learner(cfgs, spec, InProcessBatchSource(svc, 32), hub, RUN, tmp_path / "run", threading.Event())
