@@ -60,6 +60,8 @@ from learner.metrics import MetricsWriter
 from learner.synergy import SynergyReward, annealed_weight, mix_rewards
 from learner.synergy import reward_range as synergy_reward_range
 
+NORM_ROWS_WARN_AFTER = 200  # updates without a reply carrying normaliser rows before the learner says so
+
 
 def flush_denormals() -> bool:
     """Treat subnormal floats as zero in this thread's CPU arithmetic (x86 FTZ/DAZ; False where unsupported).
@@ -299,6 +301,8 @@ class Learner:
         self.o_norm = Normalizer(spec.obs_dim, self.cfg.norm_eps, self.cfg.clip_range)
         self.g_norm = Normalizer(spec.goal_dim, self.cfg.norm_eps, self.cfg.clip_range)
         self.norm_from_episodes = self.cfg.normalizer_source == "episodes"
+        self._norm_rows_seen = False  # a reply carried rows (maybe 0 of them): the replay server knows the request
+        self._batches_without_rows = 0
         if self.norm_from_episodes and getattr(source, "norm_rows", 0) <= 0:
             raise ValueError("normalizer_source 'episodes': the batch source must ask for normaliser rows "
                              "(norm_rows=LearnerConfig.norm_rows_per_reply())")
@@ -431,9 +435,17 @@ class Learner:
     def train_step(self, batch: dict) -> None:
         c = self.cfg.clip_obs
         if self.norm_from_episodes:  # the new episodes' rows that came with this batch (none: nothing new)
-            if "norm_obs" in batch and len(batch["norm_obs"]):
-                self.o_norm.update(np.clip(batch["norm_obs"], -c, c))
-                self.g_norm.update(np.clip(batch["norm_goal"], -c, c))
+            if "norm_obs" in batch:
+                self._norm_rows_seen = True
+                if len(batch["norm_obs"]):
+                    self.o_norm.update(np.clip(batch["norm_obs"], -c, c))
+                    self.g_norm.update(np.clip(batch["norm_goal"], -c, c))
+            elif not self._norm_rows_seen:
+                self._batches_without_rows += 1
+                if self._batches_without_rows == NORM_ROWS_WARN_AFTER:
+                    print(f"[learner] warning: normalizer_source 'episodes' but no batch reply in {NORM_ROWS_WARN_AFTER} "
+                          "updates carried normaliser rows: is the replay server older than this learner? The "
+                          "normaliser learns nothing until rows come", flush=True)
         else:
             self.o_norm.update(np.clip(batch["obs"], -c, c))
             self.g_norm.update(np.clip(batch["goal"], -c, c))

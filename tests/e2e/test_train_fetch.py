@@ -121,3 +121,22 @@ def test_a_schedule_changes_the_actors_and_the_learners_settings_at_its_env_step
     assert "[actor 0] schedule: phase 2 (from 2000 env steps)" in actor_log and "grasp_start_prob 0 -> 0.5" in actor_log
     assert tomllib.loads((run_dir / "config.toml").read_text())["run"]["schedule"] == schedule
     assert final_row(run_dir)["env_steps"] >= 3000 and processes_mentioning(str(run_dir)) == []
+
+
+def test_the_normaliser_following_new_episodes_learns_and_counts_each_transition_once(tmp_path):
+    """`--normalizer-source episodes` through the whole deployment (a replay server process, actors, the learner's
+    Zenoh batch source): FetchReach is learned, and the checkpointed normaliser has taken in at most the run's
+    transitions (each once), where the default's would hold every training sample (updates x batch)."""
+    run_dir = tmp_path / "run"
+    proc = coop("train", "--actors", "2", "--envs-per-actor", "2", "--env", "FetchReach-v4", "--normalizer-source",
+                "episodes", "--total-env-steps", str(BUDGET), "--eval-every", "1000", "--eval-episodes", "40",
+                "--run-dir", str(run_dir), "--seed", "1", timeout=400)
+    assert "[coop] done" in proc.stdout
+    last = _check_run_dir(run_dir, n_actors=2)
+    evals = [r["eval_success"] for r in read_metrics(run_dir / "metrics.csv") if r["eval_success"] is not None]
+    assert max(evals) >= 0.9, f"no evaluation reached 0.9: {evals}"
+    state = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    count = state["o_norm"]["count"]
+    # the rows of the episodes inserted after the learner's last reply never came; all the others did, once
+    assert 0.5 * last["env_steps"] <= count <= last["env_steps"] < last["updates"] * 256, (count, last)
+    assert state["g_norm"]["count"] == count

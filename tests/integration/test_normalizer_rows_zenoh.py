@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.config import ReplayConfig, resolve
-from learner.batch_source import InProcessBatchSource, ZenohBatchSource
+from learner.batch_source import InProcessBatchSource, ZenohBatchSource, _split
 from learner.learner import Learner
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
@@ -96,3 +96,29 @@ def test_a_learner_following_episodes_refuses_a_source_that_does_not_ask_for_row
     svc = ReplayService(spec, ReplayConfig(min_size_to_sample=1), rfn)
     with pytest.raises(ValueError, match="normalizer_source"):
         Learner(cfgs, spec, InProcessBatchSource(svc, 32), hub, RUN, tmp_path / "run", threading.Event())
+
+
+def test_a_learner_following_episodes_says_so_when_no_reply_carries_rows(zenoh_pair, fetch, tmp_path, capsys):
+    """A replay server older than the learner ignores `norm_rows`: its replies carry none, and the learner says so
+    instead of training on with an empty normaliser in silence."""
+    import learner.learner as learner_mod
+
+    hub, _, _ = zenoh_pair
+    spec, rfn = fetch
+    cfgs = _cfgs("episodes")
+    svc = ReplayService(spec, cfgs["replay"], rfn)
+    svc.insert(_episodes(spec, 2, 0))
+
+    class OldServerSource(InProcessBatchSource):  # asks for rows; gets replies without any, as from an old server
+        def next_batch(self, timeout):
+            return _split(svc.sample(self.batch_size, 1, timeout=timeout))[0]
+
+    source = OldServerSource(svc, 32, norm_rows=100)
+    learner = Learner(cfgs, spec, source, hub, RUN, tmp_path / "run", threading.Event())
+    try:
+        for _ in range(learner_mod.NORM_ROWS_WARN_AFTER):
+            learner.train_step(source.next_batch(1.0)[0])
+        assert "no batch reply in 200 updates carried normaliser rows" in capsys.readouterr().out
+        assert learner.o_norm.count == 0
+    finally:
+        learner.close()
