@@ -145,3 +145,15 @@ def test_in_process_source_brings_the_rows(tiny_spec):
     assert batch["norm_obs"].shape == (2 * tiny_spec.horizon, 4)
     batch, _ = InProcessBatchSource(svc, 8).next_batch(0.1)
     assert "norm_obs" not in batch
+
+
+def test_the_weighting_diagnostic_counts_each_stored_transition_once(tiny_spec):
+    from benchmarks._normaliser_weighting import once_statistics
+
+    eps = make_episodes(200, tiny_spec.horizon)
+    eps.obs[:100] += 4.0  # an old half and a new half: counted once each, the mean sits between them
+    arrays = {"obs": eps.obs, "achieved_goal": eps.achieved_goal, "desired_goal": eps.desired_goal}
+    o, g = once_statistics(arrays, replay_k=4, clip_obs=200.0, eps=0.01)
+    assert o.count == g.count == 200 * tiny_spec.horizon
+    np.testing.assert_allclose(o.mean, eps.obs[:, :-1].reshape(-1, 4).mean(0), atol=0.15)
+    assert np.all(np.abs(o.mean - 2.0) < 0.3)
