@@ -41,7 +41,6 @@ def once_statistics(arrays: dict[str, np.ndarray], replay_k: int, clip_obs: floa
 
 def table(run_dir: Path) -> list[dict]:
     import tomllib
-
     import torch
 
     from common.normalizer import Normalizer
