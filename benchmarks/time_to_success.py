@@ -19,7 +19,12 @@ The FetchPush protocol, for choosing a recipe (FetchPush's take-off varies from 
     python -m benchmarks time_to_success --env FetchPush-v4 --seeds 1 2 3 [--config A.toml] [--baseline-config B.toml]
 runs recipe A (default deploy/fetch_push.toml) once per seed, alternating with recipe B on the same seed when given,
 and reports the median, min and max over seeds of minutes and env steps to 50% and 90% (value: A's median minutes to
-90%; baseline: B's). A seed that never reaches a threshold within the budget is counted as not reached.
+90%; baseline: B's). A seed that never reaches a threshold within the budget is counted as not reached. Each seed's
+run directory is kept (its path is printed). Runs made earlier, e.g. one seed per session:
+    COOP_BENCH_PUSH_RUNS=DIR1:DIR2:DIR3 [COOP_BENCH_PUSH_BASELINE_RUNS=...] python -m benchmarks time_to_success \
+        --env FetchPush-v4
+summarises those directories' metrics.csv the same way instead of training (their seeds and recipes from their
+config.toml; minutes from the run's launch, so without the ~2 s of interpreter start a fresh run counts).
 """
 
 from __future__ import annotations
@@ -191,6 +196,26 @@ def push_seed(seed: int, recipe: Path, budget: int = PUSH_BUDGET) -> dict:
     return out
 
 
+def push_seed_from_dir(run_dir: Path) -> dict:
+    """`push_seed`'s figures of a finished run directory (wall time from its launch)."""
+    import tomllib
+
+    from learner.metrics import read_metrics
+
+    cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    rows = read_metrics(run_dir / "metrics.csv")
+    out = {"seed": cfg.get("run", {}).get("seed"), "recipe": f"run directory {run_dir}", "rc": None,
+           "run_dir": str(run_dir), "env": cfg.get("env", {}).get("env"),
+           "env_steps_run": max((r["env_steps"] for r in rows), default=0)}
+    for thr in (0.5, 0.9):
+        wall, steps = time_to_threshold(rows, thr)
+        out[f"wall_{int(thr * 100)}_s"], out[f"env_steps_{int(thr * 100)}"] = wall, steps
+    say(NAME, f"{run_dir} (seed {out['seed']}, {out['env_steps_run']} env steps run): 50% at "
+              f"{out['wall_50_s'] / 60:.1f} min / {out['env_steps_50']:.0f} env steps, 90% at "
+              f"{out['wall_90_s'] / 60:.1f} min / {out['env_steps_90']:.0f} env steps")
+    return out
+
+
 def summarize_push(runs: list[dict]) -> dict:
     """The protocol's figures over seeds: spread of minutes and env steps to 50% and 90%."""
     return {f"{what}_{thr}": spread([r[f"{key}_{thr}" + suffix] / div for r in runs])
@@ -198,15 +223,23 @@ def summarize_push(runs: list[dict]) -> dict:
             for what, key, suffix, div in (("minutes", "wall", "_s", 60.0), ("env_steps", "env_steps", "", 1.0))}
 
 
-def push_protocol(seeds: tuple[int, ...], recipe: Path, baseline_recipe: Path | None) -> dict:
+def push_protocol(seeds: tuple[int, ...], recipe: Path, baseline_recipe: Path | None,
+                  run_dirs: list[Path] | None = None, baseline_run_dirs: list[Path] | None = None) -> dict:
     """FetchPush-v4, once per seed with `recipe` (and with `baseline_recipe` alternately, same seeds): the median and
     range of minutes and env steps to 50% and 90%. Value: the recipe's median minutes to 90%; baseline: the baseline
-    recipe's (none given: no baseline, ratio null)."""
+    recipe's (none given: no baseline, ratio null). With `run_dirs` (and `baseline_run_dirs`), finished runs are
+    summarised instead of training."""
     runs, base = [], []
-    for seed in seeds:
-        runs.append(push_seed(seed, recipe))
-        if baseline_recipe is not None:
-            base.append(push_seed(seed, baseline_recipe))
+    if run_dirs:
+        runs = [push_seed_from_dir(d) for d in run_dirs]
+        base = [push_seed_from_dir(d) for d in baseline_run_dirs or []]
+        seeds = tuple(r["seed"] for r in runs)
+        recipe = Path(f"{len(runs)} run directories")
+    else:
+        for seed in seeds:
+            runs.append(push_seed(seed, recipe))
+            if baseline_recipe is not None:
+                base.append(push_seed(seed, baseline_recipe))
     s, b = summarize_push(runs), (summarize_push(base) if base else None)
     say(NAME, f"{recipe.name}, seeds {list(seeds)}: 90% in {s['minutes_90']['median']:.1f} min median "
               f"(range {s['minutes_90']['min']:.1f}-{s['minutes_90']['max']:.1f}, "
@@ -224,8 +257,12 @@ def run(quick: bool = False, seeds: list[int] | None = None, env: str | None = N
     say(NAME, load_note())
     seeds_t = tuple(seeds) if seeds else REACH_SEEDS
     if env == FETCH_PUSH:  # the FetchPush protocol alone: --env FetchPush-v4 --seeds 1 2 3 [--config A --baseline-config B]
+        def dirs(var: str) -> list[Path]:
+            return [Path(d) for d in os.environ.get(var, "").split(":") if d]
+
         return push_protocol(seeds_t, Path(config) if config else PUSH_RECIPE,
-                             Path(baseline_config) if baseline_config else None)
+                             Path(baseline_config) if baseline_config else None,
+                             dirs("COOP_BENCH_PUSH_RUNS"), dirs("COOP_BENCH_PUSH_BASELINE_RUNS"))
     if env not in (None, FETCH_REACH):
         raise ValueError(f"time_to_success: --env {env!r}: {FETCH_REACH} (the default) or {FETCH_PUSH}")
     r = reach(seeds_t)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import shutil
+from pathlib import Path
 
-from benchmarks.time_to_success import PUSH_RECIPE, push_seed
+from benchmarks.time_to_success import PUSH_RECIPE, push_seed, push_seed_from_dir
 
 
 def test_one_seed_of_the_recipe_runs_and_reports_thresholds_not_reached_as_nan():
@@ -12,3 +14,11 @@ def test_one_seed_of_the_recipe_runs_and_reports_thresholds_not_reached_as_nan()
     assert out["rc"] == 0 and out["seed"] == 4 and out["recipe"].endswith("fetch_push.toml")
     # 1,500 env steps: no periodic evaluation (every 10k) and no learned push; the final row's evaluation counts
     assert all(math.isnan(out[k]) or out[k] > 0 for k in ("wall_50_s", "env_steps_50", "wall_90_s", "env_steps_90"))
+    # the run directory is kept (each seed's curve is the evidence), and summarising it gives the same figures
+    run_dir = Path(out["run_dir"])
+    try:
+        again = push_seed_from_dir(run_dir)
+        assert again["seed"] == 4 and again["env"] == "FetchPush-v4"
+        assert again["env_steps_90"] == out["env_steps_90"] or math.isnan(out["env_steps_90"])
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)

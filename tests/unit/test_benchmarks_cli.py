@@ -101,6 +101,27 @@ def test_the_fetchpush_protocol_summary_takes_medians_and_counts_seeds_that_neve
     assert s["env_steps_90"]["min"] == 500e3 and s["env_steps_90"]["max"] == 650e3
 
 
+def test_the_fetchpush_protocol_summarises_finished_run_directories(tmp_path):
+    from benchmarks.time_to_success import push_protocol
+
+    dirs = []
+    for seed, (at50, at90) in {1: (2, 4), 2: (3, None)}.items():  # evaluation index where 50% / 90% is first met
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        (d / "config.toml").write_text(f'[run]\nseed = {seed}\n[env]\nenv = "FetchPush-v4"\n')
+        lines = ["wall_time_s,env_steps,eval_success"]
+        for i in range(6):
+            ok = 0.95 if at90 is not None and i >= at90 else 0.6 if i >= at50 else 0.1
+            lines += [f"{60.0 * (i + 1)},{10000 * (i + 1)},", f"{60.0 * (i + 1)},{10000 * (i + 1)},{ok}"]
+        (d / "metrics.csv").write_text("\n".join(lines) + "\n")
+        dirs.append(d)
+    out = push_protocol((), Path("unused.toml"), None, run_dirs=dirs)
+    assert [r["seed"] for r in out["runs"]] == [1, 2]
+    assert out["runs"][0]["env_steps_50"] == 30000 and out["runs"][0]["wall_90_s"] == 300.0
+    assert out["summary"]["minutes_90"]["reached"] == 1 and out["value"] == 5.0
+    assert out["summary"]["env_steps_50"]["median"] == 35000
+
+
 def test_an_env_is_refused_by_a_benchmark_that_takes_none():
     p = _bench("replay_sample", "--env", "FetchPush-v4", timeout=120)
     assert p.returncode == 2 and "takes no --env" in p.stderr
