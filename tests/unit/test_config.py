@@ -105,10 +105,25 @@ def test_deploy_configs_resolve():
     from common.config import load_toml
     from coop.cli import COMPONENT_SECTIONS
 
-    paths = sorted((Path(__file__).resolve().parents[2] / "deploy").glob("*.toml"))
+    root = Path(__file__).resolve().parents[2]
+    paths = sorted(root.glob("deploy/*.toml")) + sorted(root.glob("benchmarks/recipes/*.toml"))
     assert paths
     for path in paths:
         resolve(COMPONENT_SECTIONS["train"], None, load_toml(path))
+
+
+def test_a_candidate_fetchpush_recipe_changes_one_thing_against_the_deploy_recipe():
+    """benchmarks/recipes/fetch_push_norm_episodes.toml is deploy/fetch_push.toml with only the normaliser changed, so
+    the protocol's comparison of the two measures that change and nothing else."""
+    from pathlib import Path
+
+    from common.config import load_toml
+
+    root = Path(__file__).resolve().parents[2]
+    base = load_toml(root / "deploy" / "fetch_push.toml")
+    cand = load_toml(root / "benchmarks" / "recipes" / "fetch_push_norm_episodes.toml")
+    assert cand["learner"].pop("normalizer_source") == "episodes"
+    assert cand == base
 
 
 def test_replay_request_limits_come_from_the_learner_config():
