@@ -483,7 +483,6 @@ class Batches:
         return cls(**arr, status=ReplayStatus.from_dict(o.get("status")))
 
 
-
 # -------------------------------------------------------------------------------------------------------- weights
 def new_incarnation(previous: int = 0, now_s: float | None = None, rand: int | None = None) -> int:
     """A learner incarnation id, made at each start (or resume) of a learner: the start time in Unix milliseconds in
