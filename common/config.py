@@ -294,6 +294,11 @@ class ActorConfig:
             raise ConfigError(f"noise_eps: must be >= 0, got {self.noise_eps}")
 
 
+# Normaliser rows of new episodes a replay server keeps for the learner to take: 65,536 rows are 7 MB of FetchPush and
+# ~30 s of inserts at 2,000 transitions/s (ReplayConfig.norm_rows_kept).
+NORM_ROWS_KEPT = 65536
+
+
 @dataclass
 class ReplayConfig:
     """The replay server: storage, HER, flow control."""
@@ -341,6 +346,12 @@ class ReplayConfig:
         "leaves room for raw velocity features while keeping squared distances and the normaliser's sums far from "
         "float32 overflow.",
     )
+    norm_rows_kept: int = _f(
+        -1,
+        "Normaliser rows of new episodes kept for a learner with normalizer_source 'episodes' to take with its "
+        "batches (the oldest beyond it dropped, counted); 0: none drawn, which saves the draw at every insert; -1: "
+        f"{NORM_ROWS_KEPT} when the run's learner config says 'episodes', else 0.",
+    )
     max_version_lead: int = _f(
         1000,
         "How far an episode's policy_version may run ahead of the learner's latest reported version (the learner "
@@ -353,6 +364,8 @@ class ReplayConfig:
             raise ConfigError(f"snapshot: must be one of {', '.join(SNAPSHOT_MODES)}, got {self.snapshot!r}")
         if self.max_version_lead < 0:
             raise ConfigError(f"max_version_lead: must be >= 0, got {self.max_version_lead}")
+        if self.norm_rows_kept < -1:
+            raise ConfigError(f"norm_rows_kept: must be >= -1 (-1: from the learner's config), got {self.norm_rows_kept}")
         for n in ("max_batch_size", "max_batches_per_request", "max_pending_requests"):
             if getattr(self, n) < 0:
                 raise ConfigError(f"{n}: must be >= 0 (0: from the learner's config), got {getattr(self, n)}")
@@ -601,6 +614,9 @@ def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:
         rc.max_batches_per_request = rc.batches_per_reply
     if rc.max_pending_requests == 0:
         rc.max_pending_requests = 2 * learner("prefetch")
+    if rc.norm_rows_kept == -1:
+        source = lc.normalizer_source if lc is not None else flat.get("normalizer_source", defaults.normalizer_source)
+        rc.norm_rows_kept = NORM_ROWS_KEPT if source == "episodes" else 0
     if lc is not None and lc.batch_size > rc.max_batch_size:
         raise ConfigError(
             f"max_batch_size: {rc.max_batch_size} is below batch_size {lc.batch_size}: the replay server would refuse "

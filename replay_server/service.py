@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.config import ReplayConfig
+from common.config import NORM_ROWS_KEPT, ReplayConfig
 from common.envs import EnvSpec
 from common.messages import Ack, Batches, Episodes, MessageError, ReplayStatus
 from common.policy_lag import LagSummary, episode_lag
@@ -25,9 +25,6 @@ from replay_server.her import RewardFn, her_normalizer_rows
 from replay_server.rate_limiter import RateLimiter
 
 SNAPSHOT_CHUNK_EPISODES = 256  # episodes copied per hold of the insert lock during a snapshot
-# Normaliser rows of new episodes kept for the learner to take (`sample(norm_rows=...)`): 65,536 rows are 7 MB of
-# FetchPush and ~30 s of inserts at 2,000 transitions/s; the oldest beyond it are dropped (counted).
-NORM_ROWS_KEPT = 65536
 
 
 class ReplayService:
@@ -81,6 +78,9 @@ class ReplayService:
         self._norm_rows: deque = deque()
         self._norm_pending = 0
         self._norm_rng = np.random.default_rng([seed, 0x4E4F524D])
+        # How many are kept (0: none drawn). A config not resolved against a run's learner (-1) keeps the most, so a
+        # service built on its own serves any learner that asks.
+        self.norm_rows_kept = NORM_ROWS_KEPT if cfg.norm_rows_kept < 0 else cfg.norm_rows_kept
         self.norm_rows_dropped = 0
         self.norm_rows_sent = 0
 
@@ -98,7 +98,8 @@ class ReplayService:
             self._success.extend(float(s) for s in eps.success)
             self._returns.extend(float(r) for r in eps.ep_return)
             self._note_lag_locked(eps)
-            self._keep_norm_rows_locked(eps)
+            if self.norm_rows_kept:
+                self._keep_norm_rows_locked(eps)
             self._cond.notify_all()
             flow = self._flow_changed_locked()
         self._emit_flow(flow)
@@ -107,10 +108,13 @@ class ReplayService:
         rows = her_normalizer_rows(eps.obs, eps.achieved_goal, eps.desired_goal, self.cfg.replay_k, self._norm_rng)
         self._norm_rows.append(rows)
         self._norm_pending += len(rows[0])
-        while self._norm_pending > NORM_ROWS_KEPT:  # nobody took them in time: keep the newest
-            old = self._norm_rows.popleft()
-            self._norm_pending -= len(old[0])
-            self.norm_rows_dropped += len(old[0])
+        while self._norm_pending > self.norm_rows_kept:  # nobody took them in time: keep the newest
+            o, g = self._norm_rows.popleft()
+            drop = min(len(o), self._norm_pending - self.norm_rows_kept)
+            if drop < len(o):
+                self._norm_rows.appendleft((o[drop:], g[drop:]))
+            self._norm_pending -= drop
+            self.norm_rows_dropped += drop
 
     def _take_norm_rows_locked(self, limit: int) -> tuple[np.ndarray, np.ndarray]:
         """Up to `limit` pending normaliser rows, oldest first (a part-taken insert keeps its rest for the next)."""

@@ -52,14 +52,45 @@ def test_each_insert_s_rows_go_out_once_and_only_when_asked(tiny_spec):
     assert set(rel[rel != -7.0].astype(int)) <= {1000, 1001, 1002}
 
 
-def test_rows_nobody_takes_are_bounded_oldest_dropped_and_counted(tiny_spec, monkeypatch):
-    monkeypatch.setattr(service_mod, "NORM_ROWS_KEPT", 25)
-    svc = _svc(tiny_spec)
-    for seed in range(4):  # 4 inserts of 10 rows: the first two are dropped to keep at most 25
+def test_rows_nobody_takes_are_bounded_oldest_dropped_and_counted(tiny_spec):
+    svc = _svc(tiny_spec, norm_rows_kept=25)
+    for seed in range(4):  # 4 inserts of 10 rows: the first and half the second are dropped to keep the newest 25
         svc.insert(make_episodes(1, tiny_spec.horizon, seed=seed))
     got = svc.sample(8, timeout=0.01, norm_rows=1000)
-    assert len(got.norm_obs) == 20 and svc.norm_rows_dropped == 20
-    assert set(got.norm_goal[got.norm_goal[:, 0] != -7.0, 0].astype(int)) <= {2000, 3000}
+    assert len(got.norm_obs) == 25 and svc.norm_rows_dropped == 15
+    assert set(got.norm_goal[got.norm_goal[:, 0] != -7.0, 0].astype(int)) <= {1000, 2000, 3000}
+    second = make_episodes(1, tiny_spec.horizon, seed=1).obs[0, :-1]  # five rows of the second insert are left
+    assert all((second == row).all(axis=1).any() for row in got.norm_obs[:5])
+
+
+def test_a_replay_server_whose_learner_does_not_ask_draws_no_rows(tiny_spec, monkeypatch):
+    """The default (normaliser from batches) pays nothing at insert: no draw, nothing kept; a request that asks
+    anyway gets an empty set, which the learner's warning reports."""
+    def no_draw(*a, **k):
+        raise AssertionError("drew normaliser rows that nobody asks for")
+
+    monkeypatch.setattr(service_mod, "her_normalizer_rows", no_draw)
+    svc = _svc(tiny_spec, norm_rows_kept=0)
+    svc.insert(make_episodes(3, tiny_spec.horizon))
+    got = svc.sample(8, timeout=0.01, norm_rows=1000)
+    assert got.norm_obs.shape == (0, 4) and svc.norm_rows_dropped == 0 and svc.stats_values()["norm_rows_sent"] == 0
+
+
+def test_the_rows_kept_follow_the_run_s_learner_config():
+    from common.config import NORM_ROWS_KEPT, ConfigError, resolve
+
+    def kept(toml, sections=("replay", "learner")):
+        return resolve(list(sections), None, toml)["replay"].norm_rows_kept
+
+    assert kept({}) == 0  # the default learner takes its normaliser from batches
+    assert kept({"learner": {"normalizer_source": "episodes"}}) == NORM_ROWS_KEPT
+    # the replay process alone reads the learner's section of the run's TOML (coop train passes it config.toml)
+    assert kept({"learner": {"normalizer_source": "episodes"}}, ("replay",)) == NORM_ROWS_KEPT
+    assert kept({"learner": {"normalizer_source": "batches"}}, ("replay",)) == 0
+    assert kept({"learner": {"normalizer_source": "episodes"}, "replay": {"norm_rows_kept": 100}}) == 100
+    assert ReplayService.__init__ and ReplayConfig().norm_rows_kept == -1  # unresolved: a service built alone keeps
+    with pytest.raises(ConfigError, match="norm_rows_kept"):
+        kept({"replay": {"norm_rows_kept": -2}})
 
 
 def test_asking_for_rows_leaves_the_training_batches_as_they_were(tiny_spec):
