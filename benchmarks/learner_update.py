@@ -4,7 +4,9 @@ networks, batch 256 and 512, with the optimiser state of a long run.
 As configured: LearnerConfig's default precision (fp32), subnormals flushed to zero (`learner.learner.flush_denormals`)
 and glibc keeping freed memory (`common.threads.keep_freed_heap`). Baseline: float32 with neither, as the learner ran
 before. A third side adds `--precision bf16` (bfloat16 hidden layers: AMX matmuls), which is faster still; whether it
-learns as well is not settled (docs/performance.md), so it is opt-in.
+learns as well is not settled (docs/performance.md), so it is opt-in. A fourth, `--parallel-update` (the actor's and
+the critic's steps in two threads), is compared by wall-clock rate with the configured side (`parallel_update_wall_ratio`):
+its CPU time counts both threads, and what it gains depends on a second core being free.
 
 A long run's optimiser state is not a fresh one: in FetchPush checkpoints a third to a half of the hidden ReLU units are
 dead (zero gradient for every input), and Adam's moments of their weights decay to the smallest subnormal floats and
@@ -30,10 +32,11 @@ NAME = "learner_update"
 DESCRIPTION = "DDPG updates per CPU-second with a long run's optimiser state: the learner as configured vs plain fp32"
 
 OBS_DIM, GOAL_DIM, ACT_DIM = 25, 3, 4  # FetchPush-v4
-SIDES = {  # name: (precision, keep_freed_heap + flush_denormals)
-    "configured": (None, True),  # LearnerConfig's default precision
-    "bf16 + flush + heap": ("bf16", True),
-    "plain fp32": ("fp32", False),
+SIDES = {  # name: (precision, keep_freed_heap + flush_denormals, parallel_update)
+    "configured": (None, True, False),  # LearnerConfig's default precision
+    "bf16 + flush + heap": ("bf16", True, False),
+    "plain fp32": ("fp32", False, False),
+    "parallel update": (None, True, True),  # --parallel-update: two threads; compare its wall-clock rate
 }
 DEAD_SHARE = 0.4
 SUBNORMAL_FLOOR = 5.605193857299268e-45  # where a run's stuck Adam moments sit (4 x the smallest subnormal)
@@ -68,7 +71,7 @@ def age_like_a_long_run(agent, batch: tuple, dead_share: float = DEAD_SHARE, see
     return sub / total
 
 
-def _child(conn, precision: str | None, tuned: bool) -> None:
+def _child(conn, precision: str | None, tuned: bool, parallel: bool = False) -> None:
     import resource
 
     import torch
@@ -93,7 +96,8 @@ def _child(conn, precision: str | None, tuned: bool) -> None:
         if batch not in agents:
             torch.manual_seed(0)
             agents[batch] = DDPG(
-                OBS_DIM, GOAL_DIM, ACT_DIM, 1.0, LearnerConfig(batch_size=batch, precision=precision), torch.device("cpu")
+                OBS_DIM, GOAL_DIM, ACT_DIM, 1.0, LearnerConfig(batch_size=batch, precision=precision, parallel_update=parallel),
+                torch.device("cpu"),
             )
         agent = agents[batch]
         g = torch.Generator().manual_seed(batch)
@@ -122,9 +126,9 @@ def run(quick: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     procs, conns = {}, {}
     try:
-        for name, (precision, heap) in SIDES.items():
+        for name, (precision, heap, parallel) in SIDES.items():
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_child, args=(child, precision, heap), name=f"learner-update-{name}", daemon=True)
+            p = ctx.Process(target=_child, args=(child, precision, heap, parallel), name=f"learner-update-{name}", daemon=True)
             p.start()
             procs[name], conns[name] = p, parent
         results: dict[int, dict] = {}
@@ -160,7 +164,11 @@ def run(quick: bool = False) -> dict:
                 NAME,
                 f"batch {batch}: configured ({dtypes['configured']}) {res['configured']:.1f} vs plain fp32 "
                 f"{res['plain fp32']:.1f} updates per CPU-second -> ratio {ratio(res['configured'], res['plain fp32']):.2f} "
-                f"(bf16 + flush + heap {res['bf16 + flush + heap']:.1f}; subnormal Adam moments "
+                f"(bf16 + flush + heap {res['bf16 + flush + heap']:.1f}; --parallel-update "
+                f"{results[batch]['wall']['parallel update']:.1f} updates per wall-second against "
+                f"{results[batch]['wall']['configured']:.1f} -> ratio "
+                f"{ratio(results[batch]['wall']['parallel update'], results[batch]['wall']['configured']):.2f}; "
+                "subnormal Adam moments "
                 f"{results[batch]['subnormal_share']:.0%}; page faults per update "
                 + ", ".join(f"{n} {results[batch]['faults_per_update'][n]:.0f}" for n in SIDES)
                 + ")",
@@ -185,6 +193,8 @@ def run(quick: bool = False) -> dict:
         "bf16_ratio": ratio(head["cpu"]["bf16 + flush + heap"], head["cpu"]["plain fp32"]),
         "subnormal_share": head["subnormal_share"],
         "wall_ratio": ratio(head["wall"]["configured"], head["wall"]["plain fp32"]),
+        "parallel_update_wall": head["wall"]["parallel update"],
+        "parallel_update_wall_ratio": ratio(head["wall"]["parallel update"], head["wall"]["configured"]),
         "faults_per_update": head["faults_per_update"],
         "load": load_note(),
     }

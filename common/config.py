@@ -422,6 +422,12 @@ class LearnerConfig:
         "~1.7x cheaper updates on a CPU with AMX; learning parity with fp32 not yet established) or "
         "auto (bf16 on a CPU with AMX, else fp32).",
     )
+    parallel_update: bool = _f(
+        False,
+        "Compute each update's actor step and critic step at once, in two threads, both from the critic as it was "
+        "before the update (the reference's order; the default steps the actor against the just-updated critic): up "
+        "to ~2x the updates/s where a core is free beside the learner. Not with --synergy-gradient.",
+    )
     prefetch: int = _f(4, "Outstanding batch requests kept in flight to the replay server.")
     checkpoint_every: int = _f(
         2000,
@@ -495,6 +501,8 @@ class LearnerConfig:
             raise ConfigError(f"synergy_clip: must be >= 0 (0: no clip), got {self.synergy_clip}")
         if self.synergy and self.synergy_gradient and self.synergy_reward != "joint":
             raise ConfigError("synergy_gradient: the analytic gradient needs synergy_reward 'joint'")
+        if self.parallel_update and self.synergy and self.synergy_gradient:
+            raise ConfigError("parallel_update: not with synergy_gradient (the actor's bonus is computed in sequence)")
 
 
 SECTIONS: dict[str, type] = {

@@ -8,6 +8,10 @@ The math (baselines' HER defaults):
   twin critics (clipped double Q, TD3): Q' = min(Q'_1, Q'_2) in y, and each critic's L_critic; the actor uses Q_1
   L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2) [- mean(bonus(pi(s)))]
   target   = polyak * target + (1 - polyak) * online
+
+The order of the two steps: by default the actor's loss uses the critic just updated on the same batch (the critic
+step first); with `parallel_update` both losses use the critic as it was before the update (the reference's order:
+baselines computes both gradients in one pass), which lets the two be computed at once in two threads.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -105,6 +110,13 @@ class DDPG:
         self.actor_opt = make_adam(self.actor.parameters(), cfg.lr_actor, device)
         self.critic_opt = make_adam(self.critic.parameters(), cfg.lr_critic, device)
         self.critic2_opt = make_adam(self.critic2.parameters(), cfg.lr_critic, device) if self.critic2 is not None else None
+        # parallel_update: the actor's step runs in this one worker thread while the calling thread does the critic's
+        # (torch runs each thread's ops on that thread with torch_threads = 1, and releases the GIL inside them). The
+        # worker flushes subnormals to zero, as the learner's training thread does (learner.flush_denormals).
+        self._actor_worker = (
+            ThreadPoolExecutor(1, "ddpg-actor-step", initializer=torch.set_flush_denormal, initargs=(True,))
+            if cfg.parallel_update else None
+        )
         # The TD target's clip follows the reward range: [-1/(1-gamma), 0] for the sparse rewards.
         self.clip_return = (reward_range[0] / (1.0 - cfg.gamma), reward_range[1] / (1.0 - cfg.gamma))
 
@@ -128,6 +140,10 @@ class DDPG:
     ) -> UpdateResult:
         """One critic and one actor step. `actor_bonus(pi)`, if given, is a per-sample differentiable bonus of the
         actor's action that the actor loss subtracts (its mean)."""
+        if self._actor_worker is not None:
+            if actor_bonus is not None:
+                raise ValueError("parallel_update: an actor bonus is not supported (LearnerConfig.validate says so)")
+            return self._update_in_parallel(obs_goal, actions, rewards, next_obs_goal)
         y = self.target(rewards, next_obs_goal)
         q = self.critic(obs_goal, actions)
         lc = critic_loss(q, y)
@@ -150,6 +166,48 @@ class DDPG:
         self.actor_opt.step()
         self.critic.requires_grad_(True)
         return UpdateResult(float(lc.detach()), float(la.detach()), float(q.detach().mean()))
+
+    def _actor_step(self, obs_goal: torch.Tensor) -> torch.Tensor:
+        """The actor's step against the critic as it is (run while the critic's gradients are computed elsewhere):
+        gradients of the actor's parameters only, so nothing is written to the critic's, and no module flag is
+        touched that the other thread reads."""
+        pi = self.actor(obs_goal)
+        la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action)
+        params = [p for p in self.actor.parameters()]
+        for p, g in zip(params, torch.autograd.grad(la, params), strict=True):
+            p.grad = g
+        self.actor_opt.step()
+        return la.detach()
+
+    def _update_in_parallel(
+        self, obs_goal: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs_goal: torch.Tensor
+    ) -> UpdateResult:
+        """`update` with both losses from the critic before the update: the actor's step in the worker thread, the
+        critic's gradients here at the same time; the critic's weights change only after the actor's backward pass
+        has used them (autograd would refuse the backward pass otherwise: the weights it saved were modified)."""
+        actor_done = self._actor_worker.submit(self._actor_step, obs_goal)
+        try:
+            y = self.target(rewards, next_obs_goal)
+            q = self.critic(obs_goal, actions)
+            lc = critic_loss(q, y)
+            self.critic_opt.zero_grad(set_to_none=True)
+            lc.backward()
+            lc2 = None
+            if self.critic2 is not None:
+                lc2 = critic_loss(self.critic2(obs_goal, actions), y)
+                self.critic2_opt.zero_grad(set_to_none=True)
+                lc2.backward()
+        finally:
+            la = actor_done.result()  # also re-raises the actor step's error here
+        self.critic_opt.step()
+        if lc2 is not None:
+            self.critic2_opt.step()
+        return UpdateResult(float(lc.detach()), float(la), float(q.detach().mean()))
+
+    def close(self) -> None:
+        """Stop the parallel update's worker thread (a no-op without one)."""
+        if self._actor_worker is not None:
+            self._actor_worker.shutdown(wait=True)
 
     def update_targets(self) -> None:
         soft_update(self.actor_target, self.actor, self.cfg.polyak)
