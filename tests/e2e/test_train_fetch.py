@@ -140,3 +140,17 @@ def test_the_normaliser_following_new_episodes_learns_and_counts_each_transition
     # the rows of the episodes inserted after the learner's last reply never came; all the others did, once
     assert 0.5 * last["env_steps"] <= count <= last["env_steps"] < last["updates"] * 256, (count, last)
     assert state["g_norm"]["count"] == count
+
+
+def test_the_parallel_update_learns_through_the_whole_deployment(tmp_path):
+    """`--parallel-update` (the actor's and the critic's steps in two threads) in a real `coop train`: FetchReach is
+    learned and the run directory is the contracted one; the config records the choice."""
+    run_dir = tmp_path / "run"
+    proc = coop("train", "--actors", "2", "--envs-per-actor", "2", "--env", "FetchReach-v4", "--parallel-update",
+                "--total-env-steps", str(BUDGET), "--eval-every", "1000", "--eval-episodes", "40",
+                "--run-dir", str(run_dir), "--seed", "1", timeout=400)
+    assert "[coop] done" in proc.stdout
+    _check_run_dir(run_dir, n_actors=2)
+    evals = [r["eval_success"] for r in read_metrics(run_dir / "metrics.csv") if r["eval_success"] is not None]
+    assert max(evals) >= 0.9, f"no evaluation reached 0.9: {evals}"
+    assert tomllib.loads((run_dir / "config.toml").read_text())["learner"]["parallel_update"] is True
