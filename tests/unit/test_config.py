@@ -124,6 +124,10 @@ def test_a_candidate_fetchpush_recipe_changes_one_thing_against_the_deploy_recip
     cand = load_toml(root / "benchmarks" / "recipes" / "fetch_push_norm_episodes.toml")
     assert cand["learner"].pop("normalizer_source") == "episodes"
     assert cand == base
+    # the reference's order: the same normaliser, and the actor's and critic's steps from the critic before the update
+    ref = load_toml(root / "benchmarks" / "recipes" / "fetch_push_reference_order.toml")
+    assert ref["learner"].pop("normalizer_source") == "episodes" and ref["learner"].pop("parallel_update") is True
+    assert ref == base
 
 
 def test_replay_request_limits_come_from_the_learner_config():
