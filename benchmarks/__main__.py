@@ -12,6 +12,7 @@ import importlib
 import inspect
 import json
 import math
+import signal
 import sys
 from typing import Any
 
@@ -72,6 +73,12 @@ def _find(name: str):
     return None
 
 
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    """SIGTERM ends a benchmark as Ctrl-C does, through its `finally` clauses: the processes it started (a `coop
+    train`, children) are stopped, not left running."""
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description="Run one coop-rl benchmark.")
     parser.add_argument("name", nargs="?", help="Benchmark to run (see --list).")
@@ -127,4 +134,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     sys.exit(main())

@@ -373,6 +373,22 @@ class TrainRun:
         return self.rows[-1] if self.rows else {}
 
 
+def stop_coop_train(proc: subprocess.Popen, grace_s: float = 45.0) -> None:
+    """SIGTERM to a `coop train` launcher (it stops its children and checkpoints), SIGKILL to its process group after
+    `grace_s`."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # started in its own session: the group is the launcher's
+        except ProcessLookupError:
+            pass
+        proc.wait(5.0)
+
+
 def run_coop_train(flags: list[str], timeout_s: float, bench: str, keep_dir: bool = False) -> TrainRun:
     """Run `coop train FLAGS --run-dir TMP` as a subprocess (its output goes to a log, not to our stdout) and read
     its metrics.csv. On timeout the launcher gets SIGTERM (it stops its children), then SIGKILL."""
@@ -403,13 +419,11 @@ def run_coop_train(flags: list[str], timeout_s: float, bench: str, keep_dir: boo
     try:
         rc = proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=45.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5.0)
+        stop_coop_train(proc)
         rc = -1
+    except BaseException:  # the benchmark itself is stopped (Ctrl-C, or SIGTERM: benchmarks/__main__.py): so is the run
+        stop_coop_train(proc)
+        raise
     wall = time.monotonic() - t0
     reader.join(timeout=10.0)
     rows = read_metrics(run_dir / "metrics.csv") if (run_dir / "metrics.csv").exists() else []
