@@ -554,7 +554,7 @@ def classic_loop(
     spec, rfn = env_spec_and_reward(env_id)
     rcfg, lcfg = cfgs["replay"], cfgs["learner"]
     service = ReplayService(spec, rcfg, rfn, seed=seed)
-    source = InProcessBatchSource(service, lcfg.batch_size, norm_rows=lcfg.norm_rows_per_reply())
+    source = InProcessBatchSource(service, lcfg.batch_size, **lcfg.request_extras())
     stop = threading.Event()
     run_id = bench_run_id(bench)
     threads_before = torch.get_num_threads()

@@ -18,7 +18,7 @@ from typing import Any
 import tomli_w
 import tomllib
 
-from common.messages import MAX_ACTOR_ID
+from common.messages import MAX_ACTOR_ID, MAX_N_STEP
 from common.schedule import Phase, ScheduleError, keys_used, parse_schedule
 
 
@@ -422,6 +422,12 @@ class LearnerConfig:
         "~1.7x cheaper updates on a CPU with AMX; learning parity with fp32 not yet established) or "
         "auto (bf16 on a CPU with AMX, else fp32).",
     )
+    n_step: int = _f(
+        1,
+        "n-step returns: each TD target sums the (HER-relabelled) rewards of up to n steps and bootstraps from the "
+        "observation n steps on, discounted gamma^n (fewer steps near an episode's end); no off-policy correction. 1: "
+        "one-step (the reference). The replay server computes them for the learner's request. Not with --synergy.",
+    )
     parallel_update: bool = _f(
         False,
         "Compute each update's actor step and critic step at once, in two threads, both from the critic as it was "
@@ -471,6 +477,11 @@ class LearnerConfig:
         """What this learner's batch source asks each reply for in normaliser rows (0: none)."""
         return NORM_ROWS_PER_REPLY if self.normalizer_source == "episodes" else 0
 
+    def request_extras(self) -> dict:
+        """What this learner's batch source asks of each reply beyond batches (`BatchRequest`): normaliser rows and
+        n-step returns (keyword arguments of the batch sources)."""
+        return {"norm_rows": self.norm_rows_per_reply(), "n_step": self.n_step, "gamma": self.gamma}
+
     def validate(self) -> None:
         _positive(self, "hidden", "layers", "batch_size", "target_update_every", "publish_every", "prefetch")
         _positive(self, "torch_threads", "checkpoint_every", "checkpoint_every_s", "keep_checkpoints")
@@ -501,6 +512,10 @@ class LearnerConfig:
             raise ConfigError(f"synergy_clip: must be >= 0 (0: no clip), got {self.synergy_clip}")
         if self.synergy and self.synergy_gradient and self.synergy_reward != "joint":
             raise ConfigError("synergy_gradient: the analytic gradient needs synergy_reward 'joint'")
+        if not 1 <= self.n_step <= MAX_N_STEP:
+            raise ConfigError(f"n_step: must be in [1, {MAX_N_STEP}], got {self.n_step}")
+        if self.n_step > 1 and self.synergy:
+            raise ConfigError("n_step: not with synergy (its bonus is a one-step reward)")
         if self.parallel_update and self.synergy and self.synergy_gradient:
             raise ConfigError("parallel_update: not with synergy_gradient (the actor's bonus is computed in sequence)")
 

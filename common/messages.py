@@ -343,6 +343,7 @@ class Ack:
 
 # -------------------------------------------------------------------------------------------------------- batches
 MAX_NORM_ROWS = 65536  # normaliser rows one reply may carry (a request asking more is refused)
+MAX_N_STEP = 16  # the longest n-step return a request may ask for
 
 
 @dataclass
@@ -352,11 +353,17 @@ class BatchRequest:
     # Up to this many of the normaliser rows of newly inserted episodes (`Batches.norm_obs`) with the reply; 0 (the
     # default, and absent on the wire): none. Asked by a learner whose normaliser follows new episodes.
     norm_rows: int = 0
+    # n-step returns (`replay_server.her`): n_step > 1 asks for rewards summed over up to n_step steps, discounted by
+    # gamma, and their `Batches.discounts`; 1 (the default, and absent on the wire): one-step transitions.
+    n_step: int = 1
+    gamma: float = 0.0
 
     def encode(self) -> bytes:
-        body = {"batch_size": self.batch_size, "n_batches": self.n_batches}
+        body: dict[str, Any] = {"batch_size": self.batch_size, "n_batches": self.n_batches}
         if self.norm_rows:
             body["norm_rows"] = self.norm_rows
+        if self.n_step > 1:
+            body["n_step"], body["gamma"] = self.n_step, float(self.gamma)
         return _encode("batch_request", body)
 
     @classmethod
@@ -365,7 +372,13 @@ class BatchRequest:
         """`max_batch` and `max_batches` are the run's limits (the replay server passes its config's)."""
         o = _decode(payload, "batch_request", 4096)
         norm_rows = _int_in(o, "norm_rows", 0, MAX_NORM_ROWS) if "norm_rows" in o else 0
-        return cls(_int_in(o, "batch_size", 1, max_batch), _int_in(o, "n_batches", 1, max_batches), norm_rows)
+        n_step, gamma = (_int_in(o, "n_step", 1, MAX_N_STEP), 0.0) if "n_step" in o else (1, 0.0)
+        if n_step > 1:
+            gamma = float(_req(o, "gamma", (int, float)))
+            if not 0.0 < gamma < 1.0:
+                raise _fail("gamma", "range", f"{gamma} not in (0, 1)")
+        return cls(_int_in(o, "batch_size", 1, max_batch), _int_in(o, "n_batches", 1, max_batches), norm_rows,
+                   n_step, gamma)
 
 
 BATCH_FIELDS = ("obs", "goal", "actions", "rewards", "next_obs")
@@ -450,12 +463,17 @@ class Batches:
     # transitions drawn from the episodes inserted since the previous reply that carried some; None: not asked.
     norm_obs: np.ndarray | None = None
     norm_goal: np.ndarray | None = None
+    # n-step returns (asked with BatchRequest.n_step > 1): the discount of each row's Q(next_obs), gamma^n' with n' the
+    # steps its reward sums (fewer near an episode's end); [nb, B] like rewards. None: one-step (discount gamma).
+    discounts: np.ndarray | None = None
 
     def encode(self) -> bytes:
         body = {k: pack_array(np.asarray(getattr(self, k), dtype=np.float32)) for k in BATCH_FIELDS}
         if self.norm_obs is not None:
             for k in NORM_FIELDS:
                 body[k] = pack_array(np.asarray(getattr(self, k), dtype=np.float32))
+        if self.discounts is not None:
+            body["discounts"] = pack_array(np.asarray(self.discounts, dtype=np.float32))
         return _encode("batches", {**body, "status": self.status.to_dict()})
 
     @classmethod
@@ -480,6 +498,10 @@ class Batches:
                     raise _fail(k, "shape", f"shape {arr[k].shape}, expected [rows, {arr[like].shape[2]}]")
             if arr["norm_obs"].shape[0] != arr["norm_goal"].shape[0]:
                 raise _fail("norm_goal", "shape", f"{arr['norm_goal'].shape[0]} rows, norm_obs has {arr['norm_obs'].shape[0]}")
+        if "discounts" in o:
+            arr["discounts"] = unpack_array(o.get("discounts"), "discounts", dtype="<f4")
+            if arr["discounts"].shape != lead:
+                raise _fail("discounts", "shape", f"shape {arr['discounts'].shape} does not match rewards {lead}")
         return cls(**arr, status=ReplayStatus.from_dict(o.get("status")))
 
 

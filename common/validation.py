@@ -131,6 +131,12 @@ def check_batches(b: Batches, spec: EnvSpec, batch_size: int, n_batches: int, ma
     for name in ("obs", "goal", "next_obs", "rewards"):
         _within(getattr(b, name), max_abs_value, name, "max_abs_value")
     _within(b.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
+    if b.discounts is not None:  # n-step returns: gamma^n' in (0, 1] for each row
+        _dims({"discounts": b.discounts}, {"discounts": lead})
+        d = b.discounts
+        if not (np.isfinite(d).all() and (d > 0).all() and (d <= 1).all()):
+            bad = d[~(np.isfinite(d) & (d > 0) & (d <= 1))]
+            raise _err("discounts", "range", f"{bad.size} value(s) outside (0, 1], e.g. {bad.flat[0]!r}")
     if b.norm_obs is not None:  # normaliser rows: this run's dimensions (the decoder has checked they pair up)
         _dims({"norm_obs": b.norm_obs, "norm_goal": b.norm_goal},
               {"norm_obs": (len(b.norm_obs), spec.obs_dim), "norm_goal": (len(b.norm_goal), spec.goal_dim)})

@@ -114,14 +114,14 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
 
             service, snap = _replay_service(cfgs, spec, rfn, run_dir)
             server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
-            source = InProcessBatchSource(service, lc.batch_size, norm_rows=lc.norm_rows_per_reply())
+            source = InProcessBatchSource(service, lc.batch_size, **lc.request_extras())
             stats_thread = threading.Thread(target=server.run, kwargs={"external_stop": stop}, daemon=True)
             stats_thread.start()
             status_fn = service.status
         else:
             source = ZenohBatchSource(
                 session, run_id, lc.batch_size, cfgs["replay"].batches_per_reply, lc.prefetch, spec=spec,
-                max_abs_value=cfgs["replay"].max_abs_value, norm_rows=lc.norm_rows_per_reply(),
+                max_abs_value=cfgs["replay"].max_abs_value, **lc.request_extras(),
             )
             status_fn = None
         try:

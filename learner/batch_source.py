@@ -36,6 +36,9 @@ def _split(batches: Batches) -> list[tuple[Batch, ReplayStatus]]:
     n = batches.rewards.shape[0]
     rest = batches.status.with_lag(LagSummary()) if n > 1 else batches.status
     parts = [({k: getattr(batches, k)[i] for k in BATCH_FIELDS}, batches.status if i == 0 else rest) for i in range(n)]
+    if batches.discounts is not None:  # n-step returns: each batch its rows' discounts
+        for i, (batch, _) in enumerate(parts):
+            batch["discounts"] = batches.discounts[i]
     if batches.norm_obs is not None and n:
         parts[0][0].update({k: getattr(batches, k) for k in NORM_FIELDS})
     return parts
@@ -44,21 +47,26 @@ def _split(batches: Batches) -> list[tuple[Batch, ReplayStatus]]:
 class Sampler(Protocol):
     """What the in-process source needs of a replay service (`replay_server.service.ReplayService` is one)."""
 
-    def sample(self, batch_size: int, n_batches: int, timeout: float, norm_rows: int = 0) -> Batches | None: ...
+    def sample(
+        self, batch_size: int, n_batches: int, timeout: float, norm_rows: int = 0, n_step: int = 1, gamma: float = 0.0
+    ) -> Batches | None: ...
 
 
 class InProcessBatchSource:
     """Samples straight from a `ReplayService` in the same process (two-process mode, tests, baselines); the
     learner reaches it only through the `Sampler` protocol, so learner/ does not import replay_server/. With
-    `norm_rows` > 0 each batch also brings up to that many normaliser rows of new episodes (keys norm_obs, norm_goal)."""
+    `norm_rows` > 0 each batch also brings up to that many normaliser rows of new episodes (keys norm_obs, norm_goal);
+    with `n_step` > 1, n-step returns discounted by `gamma` (key discounts)."""
 
-    def __init__(self, service: Sampler, batch_size: int, norm_rows: int = 0) -> None:
+    def __init__(self, service: Sampler, batch_size: int, norm_rows: int = 0, n_step: int = 1, gamma: float = 0.0) -> None:
         self.service = service
         self.batch_size = batch_size
         self.norm_rows = norm_rows
+        self.n_step, self.gamma = n_step, gamma
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
-        b = self.service.sample(self.batch_size, 1, timeout=timeout, norm_rows=self.norm_rows)
+        b = self.service.sample(self.batch_size, 1, timeout=timeout, norm_rows=self.norm_rows, n_step=self.n_step,
+                                gamma=self.gamma)
         return None if b is None else _split(b)[0]
 
     def rng_state(self) -> dict | None:
@@ -80,12 +88,13 @@ class ZenohBatchSource:
     trip; decoded batches wait in a bounded queue. A prefetch thread never dies of a reply: whatever is wrong with one
     (undecodable, invalid, an error of ours handling it) is counted by reason in `rejections` and the thread asks
     again. With `norm_rows` > 0 each reply also asks for up to that many normaliser rows of new episodes (they come
-    with the reply's first batch, keys norm_obs and norm_goal)."""
+    with the reply's first batch, keys norm_obs and norm_goal); with `n_step` > 1 it asks for n-step returns discounted
+    by `gamma` (key discounts)."""
 
     def __init__(
         self, session: zenoh.Session, run_id: str, batch_size: int, batches_per_reply: int = 2, prefetch: int = 2,
         query_timeout_s: float = 5.0, rejections: Rejections | None = None, spec: EnvSpec | None = None,
-        max_abs_value: float = 1e4, norm_rows: int = 0,
+        max_abs_value: float = 1e4, norm_rows: int = 0, n_step: int = 1, gamma: float = 0.0,
     ) -> None:
         self.session = session
         # With `spec`, every reply is validated against the run (`common.validation.check_batches`).
@@ -93,7 +102,8 @@ class ZenohBatchSource:
         self.batch_size, self.batches_per_reply = batch_size, batches_per_reply
         self.key = key_sample(run_id)
         self.norm_rows = norm_rows
-        self.request = BatchRequest(batch_size, batches_per_reply, norm_rows).encode()
+        self.n_step, self.gamma = n_step, gamma
+        self.request = BatchRequest(batch_size, batches_per_reply, norm_rows, n_step, gamma).encode()
         self.query_timeout_s = query_timeout_s
         self._ready: queue.Queue = queue.Queue(maxsize=max(2, prefetch * batches_per_reply))
         self._stop = threading.Event()

@@ -2,6 +2,7 @@
 
 The math (baselines' HER defaults):
   y        = clip(r + gamma * Q'(s', pi'(s')), r_min / (1 - gamma), r_max / (1 - gamma))    (no terminals)
+             n-step returns: r the discounted sum of n' rewards, s' the state n' steps on, gamma^n' for gamma
              with rewards in [r_min, r_max]: [-1, 0] for the sparse rewards, so [-1 / (1 - gamma), 0]; a synergy
              bonus raises r_max (learner/synergy.py)
   L_critic = mean((Q(s, a) - y)^2)
@@ -31,10 +32,12 @@ from learner.networks import Actor, Critic, resolve_precision
 
 
 def td_target(
-    rewards: torch.Tensor, q_next: torch.Tensor, gamma: float, clip_return: float | tuple[float, float] | None
+    rewards: torch.Tensor, q_next: torch.Tensor, gamma: float | torch.Tensor,
+    clip_return: float | tuple[float, float] | None,
 ) -> torch.Tensor:
     """r + gamma * Q', clipped to the return range: a (low, high) pair (either may be infinite), or a number c for
-    [-c, 0] (the sparse -1 / 0 rewards), or None for no clip."""
+    [-c, 0] (the sparse -1 / 0 rewards), or None for no clip. `gamma` may be a tensor of per-row discounts (n-step
+    returns: gamma^n'); the return range is the same for any n."""
     y = rewards + gamma * q_next
     if clip_return is None:
         return y
@@ -121,14 +124,16 @@ class DDPG:
         self.clip_return = (reward_range[0] / (1.0 - cfg.gamma), reward_range[1] / (1.0 - cfg.gamma))
 
     @torch.no_grad()
-    def target(self, rewards: torch.Tensor, next_obs_goal: torch.Tensor) -> torch.Tensor:
+    def target(
+        self, rewards: torch.Tensor, next_obs_goal: torch.Tensor, discounts: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The TD target y of a batch: from the target networks (the smaller target critic with --twin-critics),
-        clipped to the return range."""
+        clipped to the return range. `discounts` (n-step returns): each row's discount of Q', else gamma."""
         a_next = self.actor_target(next_obs_goal)
         q_next = self.critic_target(next_obs_goal, a_next)
         if self.critic2_target is not None:
             q_next = clipped_double_q(q_next, self.critic2_target(next_obs_goal, a_next))
-        return td_target(rewards, q_next, self.cfg.gamma, self.clip_return)
+        return td_target(rewards, q_next, self.cfg.gamma if discounts is None else discounts, self.clip_return)
 
     def update(
         self,
@@ -137,14 +142,15 @@ class DDPG:
         rewards: torch.Tensor,
         next_obs_goal: torch.Tensor,
         actor_bonus: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        discounts: torch.Tensor | None = None,
     ) -> UpdateResult:
         """One critic and one actor step. `actor_bonus(pi)`, if given, is a per-sample differentiable bonus of the
-        actor's action that the actor loss subtracts (its mean)."""
+        actor's action that the actor loss subtracts (its mean); `discounts`: n-step returns' (`target`)."""
         if self._actor_worker is not None:
             if actor_bonus is not None:
                 raise ValueError("parallel_update: an actor bonus is not supported (LearnerConfig.validate says so)")
-            return self._update_in_parallel(obs_goal, actions, rewards, next_obs_goal)
-        y = self.target(rewards, next_obs_goal)
+            return self._update_in_parallel(obs_goal, actions, rewards, next_obs_goal, discounts)
+        y = self.target(rewards, next_obs_goal, discounts)
         q = self.critic(obs_goal, actions)
         lc = critic_loss(q, y)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -180,14 +186,15 @@ class DDPG:
         return la.detach()
 
     def _update_in_parallel(
-        self, obs_goal: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs_goal: torch.Tensor
+        self, obs_goal: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs_goal: torch.Tensor,
+        discounts: torch.Tensor | None = None,
     ) -> UpdateResult:
         """`update` with both losses from the critic before the update: the actor's step in the worker thread, the
         critic's gradients here at the same time; the critic's weights change only after the actor's backward pass
         has used them (autograd would refuse the backward pass otherwise: the weights it saved were modified)."""
         actor_done = self._actor_worker.submit(self._actor_step, obs_goal)
         try:
-            y = self.target(rewards, next_obs_goal)
+            y = self.target(rewards, next_obs_goal, discounts)
             q = self.critic(obs_goal, actions)
             lc = critic_loss(q, y)
             self.critic_opt.zero_grad(set_to_none=True)

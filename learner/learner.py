@@ -306,6 +306,11 @@ class Learner:
         if self.norm_from_episodes and getattr(source, "norm_rows", 0) <= 0:
             raise ValueError("normalizer_source 'episodes': the batch source must ask for normaliser rows "
                              "(norm_rows=LearnerConfig.norm_rows_per_reply())")
+        if self.cfg.n_step > 1 and (getattr(source, "n_step", 1), getattr(source, "gamma", None)) != (
+                self.cfg.n_step, self.cfg.gamma):
+            raise ValueError(f"n_step {self.cfg.n_step}: the batch source must ask for the learner's n-step returns "
+                             "(**LearnerConfig.request_extras())")
+        self._one_step_batches = 0  # n_step > 1: batches that came without discounts (a replay server older than us)
         self.updates = 0
         self.policy_version = 0
         self.status = ReplayStatus()
@@ -455,6 +460,15 @@ class Learner:
         # Batches decoded from the wire are read-only views on the payload: copy the two small arrays torch keeps.
         act = torch.from_numpy(np.array(batch["actions"], np.float32)).to(dev)
         rew = torch.from_numpy(np.array(batch["rewards"], np.float32)).to(dev)
+        discounts = None  # n-step returns: gamma^n' per row; one-step batches: gamma
+        if "discounts" in batch:
+            discounts = torch.from_numpy(np.array(batch["discounts"], np.float32)).to(dev)
+        elif self.cfg.n_step > 1:
+            self._one_step_batches += 1
+            if self._one_step_batches == NORM_ROWS_WARN_AFTER:
+                print(f"[learner] warning: n_step {self.cfg.n_step} but {NORM_ROWS_WARN_AFTER} batches came as one-step "
+                      "transitions (no discounts): is the replay server older than this learner? They are trained "
+                      "as one-step transitions", flush=True)
         actor_bonus = None
         if self.synergy is not None:
             # Raw observations (obs, actions and next_obs are real; HER relabelled goals and rewards only). r_int
@@ -475,7 +489,7 @@ class Learner:
             if self.cfg.synergy_gradient:
                 synergy = self.synergy
                 actor_bonus = lambda pi: weight * synergy.actor_term(obs_raw, pi)  # noqa: E731
-        r = self.agent.update(og, act, rew, nog, actor_bonus=actor_bonus)
+        r = self.agent.update(og, act, rew, nog, actor_bonus=actor_bonus, discounts=discounts)
         self._losses.append((r.critic_loss, r.actor_loss, r.q_mean))
         self._recent_losses = (r.critic_loss, r.actor_loss)
         self.updates += 1
@@ -834,6 +848,7 @@ class Learner:
 
     def close(self) -> None:
         self.evaluator.close(timeout=2.0 if self.stop.is_set() else 10.0)
+        self.agent.close()  # the parallel update's worker thread, if any
         self.metrics.close()
         self.actors.close()
         if self.replay is not None:

@@ -132,7 +132,10 @@ class EpisodeBuffer:
         self.episodes_inserted = int(episodes_inserted)
         return n
 
-    def sample(self, batch_size: int, replay_k: int, reward_fn: RewardFn, rng: np.random.Generator) -> HerBatch:
+    def sample(
+        self, batch_size: int, replay_k: int, reward_fn: RewardFn, rng: np.random.Generator, n_step: int = 1,
+        gamma: float = 1.0,
+    ) -> HerBatch:
         return sample_her_batch(
             self.obs,
             self.achieved_goal,
@@ -143,4 +146,6 @@ class EpisodeBuffer:
             replay_k,
             reward_fn,
             rng,
+            n_step=n_step,
+            gamma=gamma,
         )

@@ -136,7 +136,8 @@ class ReplayServer:
             self.rejections.error("batch_request", e)
             query.reply_err(f"bad request: {e}")
             return
-        batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S, norm_rows=req.norm_rows)
+        batches = self.service.sample(req.batch_size, req.n_batches, timeout=SAMPLE_WAIT_S, norm_rows=req.norm_rows,
+                                      n_step=req.n_step, gamma=req.gamma)
         if batches is None:
             query.reply_err("wait")
         else:

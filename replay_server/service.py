@@ -219,10 +219,14 @@ class ReplayService:
         return self.rejections.last
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, batch_size: int, n_batches: int = 1, timeout: float = 1.0, norm_rows: int = 0) -> Batches | None:
+    def sample(
+        self, batch_size: int, n_batches: int = 1, timeout: float = 1.0, norm_rows: int = 0, n_step: int = 1,
+        gamma: float = 0.0,
+    ) -> Batches | None:
         """Up to `timeout` seconds for the rate limiter to allow `n_batches` x `batch_size` samples; None if not. With
         `norm_rows` > 0 the reply also carries up to that many normaliser rows of the episodes inserted since they
-        were last taken (`Batches.norm_obs`, `norm_goal`; possibly none)."""
+        were last taken (`Batches.norm_obs`, `norm_goal`; possibly none). With `n_step` > 1: n-step returns
+        discounted by `gamma` and their `Batches.discounts` (`replay_server.her`)."""
         n = batch_size * n_batches
         deadline = time.monotonic() + timeout
         with self._cond:
@@ -233,7 +237,8 @@ class ReplayService:
                 self._cond.wait(left)
             if self._closed:
                 return None
-            parts = [self.buffer.sample(batch_size, self.cfg.replay_k, self.reward_fn, self._rng) for _ in range(n_batches)]
+            parts = [self.buffer.sample(batch_size, self.cfg.replay_k, self.reward_fn, self._rng, n_step, gamma)
+                     for _ in range(n_batches)]
             self.samples += n
             status = self._status_locked().with_lag(self._lag_window.take())  # each reply hands out the window once
             norm_obs, norm_goal = self._take_norm_rows_locked(norm_rows) if norm_rows > 0 else (None, None)
@@ -248,6 +253,7 @@ class ReplayService:
             status=status,
             norm_obs=norm_obs,
             norm_goal=norm_goal,
+            discounts=np.stack([p.discounts for p in parts]) if n_step > 1 else None,
         )
 
     # ------------------------------------------------------------------ status

@@ -154,3 +154,16 @@ def test_the_parallel_update_learns_through_the_whole_deployment(tmp_path):
     evals = [r["eval_success"] for r in read_metrics(run_dir / "metrics.csv") if r["eval_success"] is not None]
     assert max(evals) >= 0.9, f"no evaluation reached 0.9: {evals}"
     assert tomllib.loads((run_dir / "config.toml").read_text())["learner"]["parallel_update"] is True
+
+
+def test_n_step_returns_learn_through_the_whole_deployment(tmp_path):
+    """`--n-step 3`: the learner asks the replay server process for 3-step returns over Zenoh and learns FetchReach."""
+    run_dir = tmp_path / "run"
+    proc = coop("train", "--actors", "2", "--envs-per-actor", "2", "--env", "FetchReach-v4", "--n-step", "3",
+                "--total-env-steps", str(BUDGET), "--eval-every", "1000", "--eval-episodes", "40",
+                "--run-dir", str(run_dir), "--seed", "1", timeout=400)
+    assert "[coop] done" in proc.stdout and "one-step transitions" not in proc.stdout
+    _check_run_dir(run_dir, n_actors=2)
+    evals = [r["eval_success"] for r in read_metrics(run_dir / "metrics.csv") if r["eval_success"] is not None]
+    assert max(evals) >= 0.9, f"no evaluation reached 0.9: {evals}"
+    assert tomllib.loads((run_dir / "config.toml").read_text())["learner"]["n_step"] == 3

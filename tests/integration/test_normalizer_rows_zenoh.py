@@ -8,6 +8,7 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 
 from common.config import ReplayConfig, resolve
 from learner.batch_source import InProcessBatchSource, ZenohBatchSource, _split
@@ -122,3 +123,64 @@ def test_a_learner_following_episodes_says_so_when_no_reply_carries_rows(zenoh_p
         assert learner.o_norm.count == 0
     finally:
         learner.close()
+
+
+def _n_step_cfgs(**learner):
+    toml = {
+        "run": {"total_env_steps": 10_000, "eval_process": False},
+        "env": {"env": "FetchReach-v4"},
+        "replay": {"min_size_to_sample": 1, "samples_per_insert": 0.0, "max_abs_value": 1e6},
+        "learner": {"hidden": 16, "batch_size": 32, "n_step": 3, **learner},
+    }
+    return resolve(["run", "env", "zenoh", "actor", "replay", "learner"], None, toml)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_a_learner_asking_for_n_step_returns_gets_and_trains_on_them_over_zenoh(zenoh_pair, fetch, tmp_path, parallel,
+                                                                                  monkeypatch):
+    """LearnerConfig.n_step through a real replay server and the learner's Zenoh batch source: each reply's rows
+    carry gamma^n' (n' <= 3, fewer only near an episode's end), and the learner's TD target uses them."""
+    import learner.ddpg as ddpg_mod
+
+    hub, other, _ = zenoh_pair
+    spec, rfn = fetch
+    cfgs = _n_step_cfgs(parallel_update=parallel)
+    svc = ReplayService(spec, cfgs["replay"], rfn)
+    server = ReplayServer(hub, RUN, svc, stats_every_s=0.2)
+    lc = cfgs["learner"]
+    source = ZenohBatchSource(other, RUN, lc.batch_size, 2, 2, spec=spec, max_abs_value=1e6, **lc.request_extras())
+    learner = Learner(cfgs, spec, source, other, RUN, tmp_path / "run", threading.Event())
+    seen = []
+    real = ddpg_mod.td_target
+    monkeypatch.setattr(ddpg_mod, "td_target", lambda r, q, g, c: seen.append(g) or real(r, q, g, c))
+    try:
+        svc.insert(_episodes(spec, 4, 0))
+        replies = []
+
+        def a_batch() -> bool:
+            got = source.next_batch(timeout=1.0)
+            if got is not None:
+                replies.append(got)
+            return bool(replies)
+
+        wait_until(a_batch, 20.0, what="a batch")
+        batch = replies[0][0]
+        d = batch["discounts"]
+        assert d.shape == (lc.batch_size,) and np.isclose(d[:, None], [lc.gamma ** k for k in (1, 2, 3)]).any(1).all()
+        assert (np.isclose(d, lc.gamma**3)).mean() > 0.6  # most rows are not in an episode's last two steps
+        learner.train_step(batch)
+        assert len(seen) == 1 and torch.equal(seen[0], torch.from_numpy(np.array(d)))  # the target used them
+        assert source.bad_replies == 0 and learner.updates == 1
+    finally:
+        learner.close()
+        source.close()
+        server.close()
+
+
+def test_a_learner_asking_for_n_step_returns_refuses_a_source_that_does_not_ask(zenoh_pair, fetch, tmp_path):
+    hub, _, _ = zenoh_pair
+    spec, rfn = fetch
+    cfgs = _n_step_cfgs()
+    svc = ReplayService(spec, cfgs["replay"], rfn)
+    with pytest.raises(ValueError, match="n_step"):
+        Learner(cfgs, spec, InProcessBatchSource(svc, 32), hub, RUN, tmp_path / "run", threading.Event())
