@@ -21,9 +21,11 @@ metadata:
   name: coop-recipe
 data:
   recipe.toml: |
-    # FetchPush-v4 with the baselines recipe at the effective batch of its 2-worker runs (see docs/results.md):
+    # FetchPush-v4 with the baselines recipe at the effective batch of its 2-worker runs, the reference's normaliser
+    # and the reference's update order (docs/performance.md, the FetchPush protocol):
     #   coop train --config deploy/fetch_push.toml --run-dir runs/push
-    # Measured on a 2-core machine: 50% eval success at 420k env steps (29 min), 90% at 550k (39 min).
+    # Measured on a 2-core machine (protocol seeds 1-3, 2026-12-20): 90% eval success at 440k / 390k / 420k env steps,
+    # 34.3 / 29.0 / 32.3 min (the recipe before: 600k / 52.0 min and 520k / 47.3 min on seeds 1, 2).
     [run]
     actors = 2
     total_env_steps = 800000
@@ -42,3 +44,5 @@ data:
 
     [learner]
     batch_size = 512
+    normalizer_source = "episodes"  # each new transition counted once (after HER), not every training sample
+    parallel_update = true  # the actor's and critic's steps from the same critic, in two threads

@@ -112,22 +112,24 @@ def test_deploy_configs_resolve():
         resolve(COMPONENT_SECTIONS["train"], None, load_toml(path))
 
 
-def test_a_candidate_fetchpush_recipe_changes_one_thing_against_the_deploy_recipe():
-    """benchmarks/recipes/fetch_push_norm_episodes.toml is deploy/fetch_push.toml with only the normaliser changed, so
-    the protocol's comparison of the two measures that change and nothing else."""
+def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_only():
+    """The FetchPush protocol compares recipes on the same seeds, so each differs from the recipe before it
+    (benchmarks/recipes/fetch_push_2026-12-19.toml, deploy/fetch_push.toml until 2026-12-20) in its named changes
+    only: the deploy recipe is the protocol's reference-order recipe, the reference's normaliser and update order;
+    fetch_push_norm_episodes.toml is the normaliser alone (to tell the two apart)."""
     from pathlib import Path
 
     from common.config import load_toml
 
     root = Path(__file__).resolve().parents[2]
-    base = load_toml(root / "deploy" / "fetch_push.toml")
-    cand = load_toml(root / "benchmarks" / "recipes" / "fetch_push_norm_episodes.toml")
-    assert cand["learner"].pop("normalizer_source") == "episodes"
-    assert cand == base
-    # the reference's order: the same normaliser, and the actor's and critic's steps from the critic before the update
-    ref = load_toml(root / "benchmarks" / "recipes" / "fetch_push_reference_order.toml")
-    assert ref["learner"].pop("normalizer_source") == "episodes" and ref["learner"].pop("parallel_update") is True
-    assert ref == base
+    previous = load_toml(root / "benchmarks" / "recipes" / "fetch_push_2026-12-19.toml")
+    deploy = load_toml(root / "deploy" / "fetch_push.toml")
+    assert load_toml(root / "benchmarks" / "recipes" / "fetch_push_reference_order.toml") == deploy
+    assert deploy["learner"].pop("normalizer_source") == "episodes" and deploy["learner"].pop("parallel_update") is True
+    assert deploy == previous
+    norm = load_toml(root / "benchmarks" / "recipes" / "fetch_push_norm_episodes.toml")
+    assert norm["learner"].pop("normalizer_source") == "episodes"
+    assert norm == previous
 
 
 def test_replay_request_limits_come_from_the_learner_config():
