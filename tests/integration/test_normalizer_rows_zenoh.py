@@ -20,12 +20,12 @@ from tests.conftest import make_episodes, wait_until
 RUN = "ntest"
 
 
-def _cfgs(source: str):
+def _cfgs(source: str = "batches", **learner):
     toml = {
         "run": {"total_env_steps": 10_000, "eval_process": False},
         "env": {"env": "FetchReach-v4"},
         "replay": {"min_size_to_sample": 1, "samples_per_insert": 0.0, "max_abs_value": 1e6},
-        "learner": {"hidden": 16, "batch_size": 32, "normalizer_source": source},
+        "learner": {"hidden": 16, "batch_size": 32, "normalizer_source": source, **learner},
     }
     return resolve(["run", "env", "zenoh", "actor", "replay", "learner"], None, toml)
 
@@ -90,12 +90,15 @@ def test_the_default_normaliser_counts_every_training_sample(zenoh_pair, fetch, 
         learner.close()
 
 
-def test_a_learner_following_episodes_refuses_a_source_that_does_not_ask_for_rows(zenoh_pair, fetch, tmp_path):
+@pytest.mark.parametrize("learner, refusal", [({"source": "episodes"}, "normalizer_source"), ({"n_step": 3}, "n_step")])
+def test_a_learner_refuses_a_source_that_does_not_ask_for_what_it_needs(zenoh_pair, fetch, tmp_path, learner, refusal):
+    """Normaliser rows (normalizer_source 'episodes') and n-step returns are asked by the batch source: a learner
+    that needs them refuses a source that would not ask."""
     hub, _, _ = zenoh_pair
     spec, rfn = fetch
-    cfgs = _cfgs("episodes")
+    cfgs = _cfgs(**learner)
     svc = ReplayService(spec, ReplayConfig(min_size_to_sample=1), rfn)
-    with pytest.raises(ValueError, match="normalizer_source"):
+    with pytest.raises(ValueError, match=refusal):
         Learner(cfgs, spec, InProcessBatchSource(svc, 32), hub, RUN, tmp_path / "run", threading.Event())
 
 
@@ -125,16 +128,6 @@ def test_a_learner_following_episodes_says_so_when_no_reply_carries_rows(zenoh_p
         learner.close()
 
 
-def _n_step_cfgs(**learner):
-    toml = {
-        "run": {"total_env_steps": 10_000, "eval_process": False},
-        "env": {"env": "FetchReach-v4"},
-        "replay": {"min_size_to_sample": 1, "samples_per_insert": 0.0, "max_abs_value": 1e6},
-        "learner": {"hidden": 16, "batch_size": 32, "n_step": 3, **learner},
-    }
-    return resolve(["run", "env", "zenoh", "actor", "replay", "learner"], None, toml)
-
-
 @pytest.mark.parametrize("parallel", [False, True])
 def test_a_learner_asking_for_n_step_returns_gets_and_trains_on_them_over_zenoh(zenoh_pair, fetch, tmp_path, parallel,
                                                                                   monkeypatch):
@@ -144,7 +137,7 @@ def test_a_learner_asking_for_n_step_returns_gets_and_trains_on_them_over_zenoh(
 
     hub, other, _ = zenoh_pair
     spec, rfn = fetch
-    cfgs = _n_step_cfgs(parallel_update=parallel)
+    cfgs = _cfgs(n_step=3, parallel_update=parallel)
     svc = ReplayService(spec, cfgs["replay"], rfn)
     server = ReplayServer(hub, RUN, svc, stats_every_s=0.2)
     lc = cfgs["learner"]
@@ -175,12 +168,3 @@ def test_a_learner_asking_for_n_step_returns_gets_and_trains_on_them_over_zenoh(
         learner.close()
         source.close()
         server.close()
-
-
-def test_a_learner_asking_for_n_step_returns_refuses_a_source_that_does_not_ask(zenoh_pair, fetch, tmp_path):
-    hub, _, _ = zenoh_pair
-    spec, rfn = fetch
-    cfgs = _n_step_cfgs()
-    svc = ReplayService(spec, cfgs["replay"], rfn)
-    with pytest.raises(ValueError, match="n_step"):
-        Learner(cfgs, spec, InProcessBatchSource(svc, 32), hub, RUN, tmp_path / "run", threading.Event())
