@@ -178,9 +178,18 @@ def spread(xs: list[float]) -> dict:
             "reached": len(ok), "of": len(xs)}
 
 
-def push_seed(seed: int, recipe: Path, budget: int = PUSH_BUDGET) -> dict:
+def push_budget(recipe: Path) -> int:
+    """The env-step budget of one protocol run: the recipe's `[run] total_env_steps` where it sets one (a candidate
+    may cut it to stop a losing seed sooner), else PUSH_BUDGET."""
+    import tomllib
+
+    return int(tomllib.loads(recipe.read_text()).get("run", {}).get("total_env_steps", PUSH_BUDGET))
+
+
+def push_seed(seed: int, recipe: Path, budget: int | None = None) -> dict:
     """One run of `recipe` on FetchPush-v4 with `seed`: seconds (from the command's start) and env steps to 50% and
-    90% evaluation success (NaN if not reached within `budget`)."""
+    90% evaluation success (NaN if not reached within `budget`, by default `push_budget(recipe)`)."""
+    budget = push_budget(recipe) if budget is None else budget
     flags = ["--config", str(recipe), "--env", FETCH_PUSH, "--seed", str(seed), "--total-env-steps", str(budget),
              "--eval-every", str(PUSH_EVAL_EVERY), "--eval-episodes", str(EVAL_EPISODES), "--log-every-s", "30",
              "--stop-at-success", "0.9"]  # nothing after 90% is measured: the next seed starts sooner
@@ -228,7 +237,8 @@ def push_protocol(seeds: tuple[int, ...], recipe: Path, baseline_recipe: Path | 
     """FetchPush-v4, once per seed with `recipe` (and with `baseline_recipe` alternately, same seeds): the median and
     range of minutes and env steps to 50% and 90%. Value: the recipe's median minutes to 90%; baseline: the baseline
     recipe's (none given: no baseline, ratio null). With `run_dirs` (and `baseline_run_dirs`), finished runs are
-    summarised instead of training."""
+    summarised instead of training; with `baseline_run_dirs` alone, the recipe is trained and the baseline read from
+    those finished runs (the same seeds, run before on this machine)."""
     runs, base = [], []
     if run_dirs:
         runs = [push_seed_from_dir(d) for d in run_dirs]
@@ -240,6 +250,8 @@ def push_protocol(seeds: tuple[int, ...], recipe: Path, baseline_recipe: Path | 
             runs.append(push_seed(seed, recipe))
             if baseline_recipe is not None:
                 base.append(push_seed(seed, baseline_recipe))
+        if baseline_recipe is None and baseline_run_dirs:
+            base = [push_seed_from_dir(d) for d in baseline_run_dirs]
     s, b = summarize_push(runs), (summarize_push(base) if base else None)
     say(NAME, f"{recipe.name}, seeds {list(seeds)}: 90% in {s['minutes_90']['median']:.1f} min median "
               f"(range {s['minutes_90']['min']:.1f}-{s['minutes_90']['max']:.1f}, "

@@ -179,7 +179,7 @@ class DDPG:
         touched that the other thread reads."""
         pi = self.actor(obs_goal)
         la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action)
-        params = [p for p in self.actor.parameters()]
+        params = list(self.actor.parameters())
         for p, g in zip(params, torch.autograd.grad(la, params), strict=True):
             p.grad = g
         self.actor_opt.step()

@@ -60,7 +60,7 @@ from learner.metrics import MetricsWriter
 from learner.synergy import SynergyReward, annealed_weight, mix_rewards
 from learner.synergy import reward_range as synergy_reward_range
 
-NORM_ROWS_WARN_AFTER = 200  # updates without a reply carrying normaliser rows before the learner says so
+WARN_AFTER_BATCHES = 200  # batches without the normaliser rows or n-step discounts asked for before the learner says so
 
 
 def flush_denormals() -> bool:
@@ -447,8 +447,8 @@ class Learner:
                     self.g_norm.update(np.clip(batch["norm_goal"], -c, c))
             elif not self._norm_rows_seen:
                 self._batches_without_rows += 1
-                if self._batches_without_rows == NORM_ROWS_WARN_AFTER:
-                    print(f"[learner] warning: normalizer_source 'episodes' but no batch reply in {NORM_ROWS_WARN_AFTER} "
+                if self._batches_without_rows == WARN_AFTER_BATCHES:
+                    print(f"[learner] warning: normalizer_source 'episodes' but no batch reply in {WARN_AFTER_BATCHES} "
                           "updates carried normaliser rows: is the replay server older than this learner? The "
                           "normaliser learns nothing until rows come", flush=True)
         else:
@@ -465,8 +465,8 @@ class Learner:
             discounts = torch.from_numpy(np.array(batch["discounts"], np.float32)).to(dev)
         elif self.cfg.n_step > 1:
             self._one_step_batches += 1
-            if self._one_step_batches == NORM_ROWS_WARN_AFTER:
-                print(f"[learner] warning: n_step {self.cfg.n_step} but {NORM_ROWS_WARN_AFTER} batches came as one-step "
+            if self._one_step_batches == WARN_AFTER_BATCHES:
+                print(f"[learner] warning: n_step {self.cfg.n_step} but {WARN_AFTER_BATCHES} batches came as one-step "
                       "transitions (no discounts): is the replay server older than this learner? They are trained "
                       "as one-step transitions", flush=True)
         actor_bonus = None

@@ -120,7 +120,7 @@ def test_a_learner_following_episodes_says_so_when_no_reply_carries_rows(zenoh_p
     source = OldServerSource(svc, 32, norm_rows=100)
     learner = Learner(cfgs, spec, source, hub, RUN, tmp_path / "run", threading.Event())
     try:
-        for _ in range(learner_mod.NORM_ROWS_WARN_AFTER):
+        for _ in range(learner_mod.WARN_AFTER_BATCHES):
             learner.train_step(source.next_batch(1.0)[0])
         assert "no batch reply in 200 updates carried normaliser rows" in capsys.readouterr().out
         assert learner.o_norm.count == 0

@@ -101,11 +101,10 @@ def test_the_fetchpush_protocol_summary_takes_medians_and_counts_seeds_that_neve
     assert s["env_steps_90"]["min"] == 500e3 and s["env_steps_90"]["max"] == 650e3
 
 
-def test_the_fetchpush_protocol_summarises_finished_run_directories(tmp_path):
-    from benchmarks.time_to_success import push_protocol
-
+def _finished_push_runs(tmp_path, curves):
+    """Run directories as `coop train` leaves them: {seed: (evaluation index first at 50%, at 90% or None)}."""
     dirs = []
-    for seed, (at50, at90) in {1: (2, 4), 2: (3, None)}.items():  # evaluation index where 50% / 90% is first met
+    for seed, (at50, at90) in curves.items():
         d = tmp_path / f"s{seed}"
         d.mkdir()
         (d / "config.toml").write_text(f'[run]\nseed = {seed}\n[env]\nenv = "FetchPush-v4"\n')
@@ -115,11 +114,47 @@ def test_the_fetchpush_protocol_summarises_finished_run_directories(tmp_path):
             lines += [f"{60.0 * (i + 1)},{10000 * (i + 1)},", f"{60.0 * (i + 1)},{10000 * (i + 1)},{ok}"]
         (d / "metrics.csv").write_text("\n".join(lines) + "\n")
         dirs.append(d)
+    return dirs
+
+
+def test_the_fetchpush_protocol_summarises_finished_run_directories(tmp_path):
+    from benchmarks.time_to_success import push_protocol
+
+    dirs = _finished_push_runs(tmp_path, {1: (2, 4), 2: (3, None)})
     out = push_protocol((), Path("unused.toml"), None, run_dirs=dirs)
     assert [r["seed"] for r in out["runs"]] == [1, 2]
     assert out["runs"][0]["env_steps_50"] == 30000 and out["runs"][0]["wall_90_s"] == 300.0
     assert out["summary"]["minutes_90"]["reached"] == 1 and out["value"] == 5.0
     assert out["summary"]["env_steps_50"]["median"] == 35000
+
+
+def test_the_fetchpush_protocol_trains_the_recipe_beside_finished_baseline_runs(tmp_path, monkeypatch):
+    """--config A with COOP_BENCH_PUSH_BASELINE_RUNS: A is trained on each seed (push_seed, replaced here: it runs
+    coop train), the baseline read from the finished runs, and the ratio is of the two medians."""
+    import benchmarks.time_to_success as tts
+
+    trained = []
+
+    def fake_push_seed(seed, recipe, budget=None):
+        trained.append((seed, recipe))
+        return {"seed": seed, "wall_50_s": 60.0, "env_steps_50": 10000, "wall_90_s": 120.0, "env_steps_90": 20000}
+
+    monkeypatch.setattr(tts, "push_seed", fake_push_seed)
+    base = _finished_push_runs(tmp_path, {1: (2, 4), 2: (3, 3)})  # 90% at 300 s and 240 s: median 4.5 min
+    out = tts.push_protocol((1, 2), Path("cand.toml"), None, baseline_run_dirs=base)
+    assert trained == [(1, Path("cand.toml")), (2, Path("cand.toml"))]
+    assert [r["seed"] for r in out["baseline_runs"]] == [1, 2]
+    assert out["value"] == 2.0 and out["baseline"] == 4.5 and out["ratio"] == pytest.approx(2.0 / 4.5)
+
+
+def test_the_fetchpush_protocol_budget_is_the_recipes_own_where_it_sets_one(tmp_path):
+    from benchmarks.time_to_success import PUSH_BUDGET, push_budget
+
+    root = Path(__file__).resolve().parents[2]
+    assert push_budget(root / "benchmarks" / "recipes" / "fetch_push_n_step3.toml") == 600_000
+    bare = tmp_path / "bare.toml"
+    bare.write_text('[env]\nenv = "FetchPush-v4"\n')
+    assert push_budget(bare) == PUSH_BUDGET
 
 
 def test_an_env_is_refused_by_a_benchmark_that_takes_none():

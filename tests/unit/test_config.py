@@ -116,7 +116,8 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     """The FetchPush protocol compares recipes on the same seeds, so each differs from the recipe before it
     (benchmarks/recipes/fetch_push_2026-12-19.toml, deploy/fetch_push.toml until 2026-12-20) in its named changes
     only: the deploy recipe is the protocol's reference-order recipe, the reference's normaliser and update order;
-    fetch_push_norm_episodes.toml is the normaliser alone (to tell the two apart)."""
+    fetch_push_norm_episodes.toml is the normaliser alone (to tell the two apart); later candidates differ from the
+    deploy recipe."""
     from pathlib import Path
 
     from common.config import load_toml
@@ -130,6 +131,11 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     norm = load_toml(root / "benchmarks" / "recipes" / "fetch_push_norm_episodes.toml")
     assert norm["learner"].pop("normalizer_source") == "episodes"
     assert norm == previous
+    # candidates against the deploy recipe: 3-step returns, with a budget cut to stop a losing seed sooner
+    deploy = load_toml(root / "deploy" / "fetch_push.toml")
+    n3 = load_toml(root / "benchmarks" / "recipes" / "fetch_push_n_step3.toml")
+    assert n3["learner"].pop("n_step") == 3 and n3["run"].pop("total_env_steps") < deploy["run"].pop("total_env_steps")
+    assert n3 == deploy
 
 
 def test_replay_request_limits_come_from_the_learner_config():
