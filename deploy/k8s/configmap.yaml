@@ -22,10 +22,11 @@ metadata:
 data:
   recipe.toml: |
     # FetchPush-v4 with the baselines recipe at the effective batch of its 2-worker runs, the reference's normaliser
-    # and the reference's update order (docs/performance.md, the FetchPush protocol):
+    # and update order, and 3-step returns (docs/performance.md, the FetchPush protocol):
     #   coop train --config deploy/fetch_push.toml --run-dir runs/push
-    # Measured on a 2-core machine (protocol seeds 1-3, 2026-12-20): 90% eval success at 440k / 390k / 420k env steps,
-    # 34.3 / 29.0 / 32.3 min (the recipe before: 600k / 52.0 min and 520k / 47.3 min on seeds 1, 2).
+    # Measured on a 2-core machine (protocol seeds 1-3, 2026-12-20): 90% eval success at 320k / 270k / 230k env steps,
+    # 20.6 / 17.1 / 14.4 min (the recipe before, benchmarks/recipes/fetch_push_reference_order.toml: 440k / 34.3,
+    # 390k / 29.0, 420k / 32.3 min).
     [run]
     actors = 2
     total_env_steps = 800000
@@ -46,3 +47,4 @@ data:
     batch_size = 512
     normalizer_source = "episodes"  # each new transition counted once (after HER), not every training sample
     parallel_update = true  # the actor's and critic's steps from the same critic, in two threads
+    n_step = 3  # HER-relabelled rewards summed over up to 3 steps, bootstrapped with gamma^n (no off-policy correction)

@@ -113,29 +113,37 @@ def test_deploy_configs_resolve():
 
 
 def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_only():
-    """The FetchPush protocol compares recipes on the same seeds, so each differs from the recipe before it
-    (benchmarks/recipes/fetch_push_2026-12-19.toml, deploy/fetch_push.toml until 2026-12-20) in its named changes
-    only: the deploy recipe is the protocol's reference-order recipe, the reference's normaliser and update order;
-    fetch_push_norm_episodes.toml is the normaliser alone (to tell the two apart); later candidates differ from the
-    deploy recipe."""
+    """The FetchPush protocol compares recipes on the same seeds, so each differs from the recipe before it in its
+    named changes only: fetch_push_reference_order.toml is the recipe of 2026-12-19 with the reference's normaliser
+    and update order, fetch_push_norm_episodes.toml the normaliser alone (to tell the two apart); the deploy recipe
+    is the reference-order one with 3-step returns, and fetch_push_n_step3.toml is the deploy recipe as the protocol
+    ran it (its budget cut to stop a losing seed sooner)."""
     from pathlib import Path
 
     from common.config import load_toml
 
-    root = Path(__file__).resolve().parents[2]
-    previous = load_toml(root / "benchmarks" / "recipes" / "fetch_push_2026-12-19.toml")
-    deploy = load_toml(root / "deploy" / "fetch_push.toml")
-    assert load_toml(root / "benchmarks" / "recipes" / "fetch_push_reference_order.toml") == deploy
-    assert deploy["learner"].pop("normalizer_source") == "episodes" and deploy["learner"].pop("parallel_update") is True
-    assert deploy == previous
-    norm = load_toml(root / "benchmarks" / "recipes" / "fetch_push_norm_episodes.toml")
+    recipes = Path(__file__).resolve().parents[2] / "benchmarks" / "recipes"
+    previous = load_toml(recipes / "fetch_push_2026-12-19.toml")
+    refo = load_toml(recipes / "fetch_push_reference_order.toml")
+    assert refo["learner"].pop("normalizer_source") == "episodes" and refo["learner"].pop("parallel_update") is True
+    assert refo == previous
+    norm = load_toml(recipes / "fetch_push_norm_episodes.toml")
     assert norm["learner"].pop("normalizer_source") == "episodes"
     assert norm == previous
-    # candidates against the deploy recipe: 3-step returns, with a budget cut to stop a losing seed sooner
-    deploy = load_toml(root / "deploy" / "fetch_push.toml")
-    n3 = load_toml(root / "benchmarks" / "recipes" / "fetch_push_n_step3.toml")
-    assert n3["learner"].pop("n_step") == 3 and n3["run"].pop("total_env_steps") < deploy["run"].pop("total_env_steps")
+    deploy = load_toml(recipes.parents[1] / "deploy" / "fetch_push.toml")
+    n3 = load_toml(recipes / "fetch_push_n_step3.toml")
+    assert n3["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
+    n3["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
     assert n3 == deploy
+    assert deploy["learner"].pop("n_step") == 3
+    assert deploy == load_toml(recipes / "fetch_push_reference_order.toml")
+    # FetchPickAndPlace's candidate: its deploy recipe with the FetchPush protocol's three changes, a shorter budget
+    pick = load_toml(recipes.parents[1] / "deploy" / "fetch_pick_and_place.toml")
+    cand = load_toml(recipes / "fetch_pick_and_place_n_step3.toml")
+    assert cand["run"].pop("total_env_steps") < pick["run"].pop("total_env_steps")
+    for key, value in (("normalizer_source", "episodes"), ("parallel_update", True), ("n_step", 3)):
+        assert cand["learner"].pop(key) == value
+    assert cand == pick
 
 
 def test_replay_request_limits_come_from_the_learner_config():
