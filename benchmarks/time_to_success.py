@@ -12,7 +12,7 @@ Seeds 1, 2, 3 by default (`--seeds`), run alternately (distributed, classic, nex
 medians, so one seed's lucky or late take-off does not decide. FetchReach's 95% comes at 1,500-4,000 env steps
 depending on the seed, far more than the distributed run's start-up changes, which is why one seed could not.
 Full mode adds FetchPush-v4 with the recipe in deploy/fetch_push.toml (2 actors, batch 512) to 0.5 and 0.9 (eval every
-10k steps, 20 episodes; about 40 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
+10k steps, 20 episodes; about 20 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
 COOP_BENCH_PUSH_RUN_DIR=DIR the FetchPush numbers are read from an existing run's DIR/metrics.csv instead.
 
 The FetchPush protocol, for choosing a recipe (FetchPush's take-off varies from seed to seed, so one run cannot):
@@ -24,7 +24,9 @@ run directory is kept (its path is printed). Runs made earlier, e.g. one seed pe
     COOP_BENCH_PUSH_RUNS=DIR1:DIR2:DIR3 [COOP_BENCH_PUSH_BASELINE_RUNS=...] python -m benchmarks time_to_success \
         --env FetchPush-v4
 summarises those directories' metrics.csv the same way instead of training (their seeds and recipes from their
-config.toml; minutes from the run's launch, so without the ~2 s of interpreter start a fresh run counts).
+config.toml; minutes from the run's launch, so without the ~2 s of interpreter start a fresh run counts). With
+COOP_BENCH_PUSH_BASELINE_RUNS alone (and --config A), A is trained and compared with those finished baseline runs.
+The budget is the recipe's own [run] total_env_steps where it sets one (a candidate may cut it), else 800k.
 """
 
 from __future__ import annotations
