@@ -87,9 +87,13 @@ def test_actor_holds_and_learner_waits_while_the_replay_server_is_gone(fetch, tm
         first.close()  # the replay server goes away
 
         # The actor holds its rounds of 2 episodes: 2, 4, then 6 -> the oldest dropped to keep 5; full: it pauses.
+        # A round put just before the server went (never acknowledged) counts against the same bound and goes first,
+        # a whole message at a time: the hold still reaches 5 with 1 of its own dropped.
         wait_until(lambda: actor.held.full, timeout=60, what="the actor's hold to fill")
         wait_until(lambda: heard.get("actor", {}).get("episodes_held") == 5, timeout=30, what="the actor's stats")
-        assert heard["actor"]["waiting_for_replay"] is True and heard["actor"]["episodes_dropped"] == 1
+        assert len(actor.unacked) == 0 and actor.held.dropped == 1
+        assert heard["actor"]["waiting_for_replay"] is True
+        assert heard["actor"]["episodes_dropped"] == 1 + actor.unacked.dropped
         sent = actor.episodes
         # The learner says it waits: a line at once, and its stats.
         wait_until(lambda: heard.get("learner", {}).get("waiting_for") == "replay", timeout=30,
