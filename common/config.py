@@ -21,6 +21,8 @@ import tomllib
 from common.messages import MAX_ACTOR_ID, MAX_N_STEP
 from common.schedule import Phase, ScheduleError, keys_used, parse_schedule
 
+MAX_POLICY_DELAY = 100  # LearnerConfig.policy_delay: beyond this the actor would hardly learn
+
 
 def _f(default: Any, help: str, **kw: Any) -> Any:
     if isinstance(default, list):
@@ -428,6 +430,12 @@ class LearnerConfig:
         "observation n steps on, discounted gamma^n (fewer steps near an episode's end); no off-policy correction. 1: "
         "one-step (the reference). The replay server computes them for the learner's request. Not with --synergy.",
     )
+    policy_delay: int = _f(
+        1,
+        "Critic steps per actor step (TD3's delayed policy updates, d): every update steps the critic, every d-th "
+        "(the first, then every d on) the actor too; target averaging keeps its own schedule (--target-update-every). "
+        "1: every update steps both (the reference).",
+    )
     parallel_update: bool = _f(
         False,
         "Compute each update's actor step and critic step at once, in two threads, both from the critic as it was "
@@ -514,6 +522,8 @@ class LearnerConfig:
             raise ConfigError("synergy_gradient: the analytic gradient needs synergy_reward 'joint'")
         if not 1 <= self.n_step <= MAX_N_STEP:
             raise ConfigError(f"n_step: must be in [1, {MAX_N_STEP}], got {self.n_step}")
+        if not 1 <= self.policy_delay <= MAX_POLICY_DELAY:
+            raise ConfigError(f"policy_delay: must be in [1, {MAX_POLICY_DELAY}], got {self.policy_delay}")
         if self.n_step > 1 and self.synergy:
             raise ConfigError("n_step: not with synergy (its bonus is a one-step reward)")
         if self.parallel_update and self.synergy and self.synergy_gradient:

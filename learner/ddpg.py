@@ -10,6 +10,9 @@ The math (baselines' HER defaults):
   L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2) [- mean(bonus(pi(s)))]
   target   = polyak * target + (1 - polyak) * online
 
+Delayed policy updates (TD3, `policy_delay` d): the critic steps at every update, the actor at the first and then
+every d-th only; the target averaging keeps its own schedule.
+
 The order of the two steps: by default the actor's loss uses the critic just updated on the same batch (the critic
 step first); with `parallel_update` both losses use the critic as it was before the update (the reference's order:
 baselines computes both gradients in one pass), which lets the two be computed at once in two threads.
@@ -120,6 +123,8 @@ class DDPG:
             ThreadPoolExecutor(1, "ddpg-actor-step", initializer=torch.set_flush_denormal, initargs=(True,))
             if cfg.parallel_update else None
         )
+        self.updates = 0  # updates done (a checkpoint's count on resume): policy_delay's phase
+        self._actor_loss = float("nan")  # the last actor step's loss, reported by updates without one
         # The TD target's clip follows the reward range: [-1/(1-gamma), 0] for the sparse rewards.
         self.clip_return = (reward_range[0] / (1.0 - cfg.gamma), reward_range[1] / (1.0 - cfg.gamma))
 
@@ -145,11 +150,15 @@ class DDPG:
         discounts: torch.Tensor | None = None,
     ) -> UpdateResult:
         """One critic and one actor step. `actor_bonus(pi)`, if given, is a per-sample differentiable bonus of the
-        actor's action that the actor loss subtracts (its mean); `discounts`: n-step returns' (`target`)."""
+        actor's action that the actor loss subtracts (its mean); `discounts`: n-step returns' (`target`). With
+        policy_delay d > 1 only every d-th update (the first, then every d on) steps the actor; the others report
+        the last actor step's loss."""
+        step_actor = self.updates % self.cfg.policy_delay == 0
+        self.updates += 1
         if self._actor_worker is not None:
             if actor_bonus is not None:
                 raise ValueError("parallel_update: an actor bonus is not supported (LearnerConfig.validate says so)")
-            return self._update_in_parallel(obs_goal, actions, rewards, next_obs_goal, discounts)
+            return self._update_in_parallel(obs_goal, actions, rewards, next_obs_goal, discounts, step_actor)
         y = self.target(rewards, next_obs_goal, discounts)
         q = self.critic(obs_goal, actions)
         lc = critic_loss(q, y)
@@ -161,6 +170,8 @@ class DDPG:
             self.critic2_opt.zero_grad(set_to_none=True)
             lc2.backward()
             self.critic2_opt.step()
+        if not step_actor:
+            return UpdateResult(float(lc.detach()), self._actor_loss, float(q.detach().mean()))
 
         pi = self.actor(obs_goal)
         # The actor's gradient flows through the critic's input only: skip the critic's weight gradients.
@@ -171,7 +182,8 @@ class DDPG:
         la.backward()
         self.actor_opt.step()
         self.critic.requires_grad_(True)
-        return UpdateResult(float(lc.detach()), float(la.detach()), float(q.detach().mean()))
+        self._actor_loss = float(la.detach())
+        return UpdateResult(float(lc.detach()), self._actor_loss, float(q.detach().mean()))
 
     def _actor_step(self, obs_goal: torch.Tensor) -> torch.Tensor:
         """The actor's step against the critic as it is (run while the critic's gradients are computed elsewhere):
@@ -187,12 +199,13 @@ class DDPG:
 
     def _update_in_parallel(
         self, obs_goal: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, next_obs_goal: torch.Tensor,
-        discounts: torch.Tensor | None = None,
+        discounts: torch.Tensor | None = None, step_actor: bool = True,
     ) -> UpdateResult:
         """`update` with both losses from the critic before the update: the actor's step in the worker thread, the
         critic's gradients here at the same time; the critic's weights change only after the actor's backward pass
-        has used them (autograd would refuse the backward pass otherwise: the weights it saved were modified)."""
-        actor_done = self._actor_worker.submit(self._actor_step, obs_goal)
+        has used them (autograd would refuse the backward pass otherwise: the weights it saved were modified).
+        `step_actor` False (policy_delay): the critic's step alone."""
+        actor_done = self._actor_worker.submit(self._actor_step, obs_goal) if step_actor else None
         try:
             y = self.target(rewards, next_obs_goal, discounts)
             q = self.critic(obs_goal, actions)
@@ -205,11 +218,12 @@ class DDPG:
                 self.critic2_opt.zero_grad(set_to_none=True)
                 lc2.backward()
         finally:
-            la = actor_done.result()  # also re-raises the actor step's error here
+            if actor_done is not None:
+                self._actor_loss = float(actor_done.result())  # also re-raises the actor step's error here
         self.critic_opt.step()
         if lc2 is not None:
             self.critic2_opt.step()
-        return UpdateResult(float(lc.detach()), float(la), float(q.detach().mean()))
+        return UpdateResult(float(lc.detach()), self._actor_loss, float(q.detach().mean()))
 
     def close(self) -> None:
         """Stop the parallel update's worker thread (a no-op without one)."""
@@ -240,6 +254,7 @@ class DDPG:
             "critic_target": self.critic_target.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
+            "updates": self.updates,
             **(
                 {"critic2": self.critic2.state_dict(), "critic2_target": self.critic2_target.state_dict(),
                  "critic2_opt": self.critic2_opt.state_dict()}
@@ -262,6 +277,7 @@ class DDPG:
         names = ["actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"]
         for name in names + (["critic2", "critic2_target", "critic2_opt"] if twin else []):
             getattr(self, name).load_state_dict(d[name])
+        self.updates = int(d.get("updates", 0))  # checkpoints before policy_delay: phase 0
         old = (learning_rate(self.actor_opt), learning_rate(self.critic_opt))
         self.set_learning_rates(self.cfg.lr_actor, self.cfg.lr_critic)
         changed = []
