@@ -23,7 +23,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import torch
@@ -204,11 +204,17 @@ class DDPG:
         """`update` with both losses from the critic before the update: the actor's step in the worker thread, the
         critic's gradients here at the same time; the critic's weights change only after the actor's backward pass
         has used them (autograd would refuse the backward pass otherwise: the weights it saved were modified).
-        `step_actor` False (policy_delay): the critic's step alone."""
+        `step_actor` False (policy_delay): the critic's step alone, its TD target computed in the worker thread
+        meanwhile the critic's forward pass runs here (the target networks are read only until the next update)."""
         actor_done = self._actor_worker.submit(self._actor_step, obs_goal) if step_actor else None
+        target_done = None if step_actor else self._actor_worker.submit(self.target, rewards, next_obs_goal, discounts)
         try:
-            y = self.target(rewards, next_obs_goal, discounts)
-            q = self.critic(obs_goal, actions)
+            if target_done is None:
+                y = self.target(rewards, next_obs_goal, discounts)
+                q = self.critic(obs_goal, actions)
+            else:
+                q = self.critic(obs_goal, actions)
+                y = target_done.result()
             lc = critic_loss(q, y)
             self.critic_opt.zero_grad(set_to_none=True)
             lc.backward()
@@ -218,6 +224,8 @@ class DDPG:
                 self.critic2_opt.zero_grad(set_to_none=True)
                 lc2.backward()
         finally:
+            if target_done is not None:
+                wait([target_done])  # done with the target networks before anything else may change them
             if actor_done is not None:
                 self._actor_loss = float(actor_done.result())  # also re-raises the actor step's error here
         self.critic_opt.step()

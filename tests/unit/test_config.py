@@ -117,7 +117,8 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     named changes only: fetch_push_reference_order.toml is the recipe of 2026-12-19 with the reference's normaliser
     and update order, fetch_push_norm_episodes.toml the normaliser alone (to tell the two apart); the deploy recipe
     is the reference-order one with 3-step returns, and fetch_push_n_step3.toml is the deploy recipe as the protocol
-    ran it (its budget cut to stop a losing seed sooner)."""
+    ran it (its budget cut to stop a losing seed sooner); fetch_push_policy_delay2.toml is the deploy recipe with
+    TD3's delayed policy updates."""
     from pathlib import Path
 
     from common.config import load_toml
@@ -135,6 +136,12 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     assert n3["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
     n3["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
     assert n3 == deploy
+    # the delayed-policy candidate: the deploy recipe with policy_delay 2, a shorter budget
+    delayed = load_toml(recipes / "fetch_push_policy_delay2.toml")
+    assert delayed["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
+    assert delayed["learner"].pop("policy_delay") == 2
+    delayed["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
+    assert delayed == deploy
     assert deploy["learner"].pop("n_step") == 3
     assert deploy == load_toml(recipes / "fetch_push_reference_order.toml")
     # FetchPickAndPlace's candidate: its deploy recipe with the FetchPush protocol's three changes, a shorter budget
