@@ -6,7 +6,9 @@ and glibc keeping freed memory (`common.threads.keep_freed_heap`). Baseline: flo
 before. A third side adds `--precision bf16` (bfloat16 hidden layers: AMX matmuls), which is faster still; whether it
 learns as well is not settled (docs/performance.md), so it is opt-in. A fourth, `--parallel-update` (the actor's and
 the critic's steps in two threads), is compared by wall-clock rate with the configured side (`parallel_update_wall_ratio`):
-its CPU time counts both threads, and what it gains depends on a second core being free.
+its CPU time counts both threads, and what it gains depends on a second core being free. A fifth adds
+`--policy-delay 2` to it (TD3's delayed policy updates: the actor stepped at every second update), compared by
+wall-clock rate with the parallel update (`policy_delay_wall_ratio`).
 
 A long run's optimiser state is not a fresh one: in FetchPush checkpoints a third to a half of the hidden ReLU units are
 dead (zero gradient for every input), and Adam's moments of their weights decay to the smallest subnormal floats and
@@ -32,11 +34,12 @@ NAME = "learner_update"
 DESCRIPTION = "DDPG updates per CPU-second with a long run's optimiser state: the learner as configured vs plain fp32"
 
 OBS_DIM, GOAL_DIM, ACT_DIM = 25, 3, 4  # FetchPush-v4
-SIDES = {  # name: (precision, keep_freed_heap + flush_denormals, parallel_update)
-    "configured": (None, True, False),  # LearnerConfig's default precision
-    "bf16 + flush + heap": ("bf16", True, False),
-    "plain fp32": ("fp32", False, False),
-    "parallel update": (None, True, True),  # --parallel-update: two threads; compare its wall-clock rate
+SIDES = {  # name: (precision, keep_freed_heap + flush_denormals, parallel_update, policy_delay)
+    "configured": (None, True, False, 1),  # LearnerConfig's default precision
+    "bf16 + flush + heap": ("bf16", True, False, 1),
+    "plain fp32": ("fp32", False, False, 1),
+    "parallel update": (None, True, True, 1),  # --parallel-update: two threads; compare its wall-clock rate
+    "parallel + policy delay 2": (None, True, True, 2),  # and --policy-delay 2 (deploy/fetch_push.toml's candidate)
 }
 DEAD_SHARE = 0.4
 SUBNORMAL_FLOOR = 5.605193857299268e-45  # where a run's stuck Adam moments sit (4 x the smallest subnormal)
@@ -71,7 +74,7 @@ def age_like_a_long_run(agent, batch: tuple, dead_share: float = DEAD_SHARE, see
     return sub / total
 
 
-def _child(conn, precision: str | None, tuned: bool, parallel: bool = False) -> None:
+def _child(conn, precision: str | None, tuned: bool, parallel: bool = False, policy_delay: int = 1) -> None:
     import resource
 
     import torch
@@ -96,7 +99,8 @@ def _child(conn, precision: str | None, tuned: bool, parallel: bool = False) -> 
         if batch not in agents:
             torch.manual_seed(0)
             agents[batch] = DDPG(
-                OBS_DIM, GOAL_DIM, ACT_DIM, 1.0, LearnerConfig(batch_size=batch, precision=precision, parallel_update=parallel),
+                OBS_DIM, GOAL_DIM, ACT_DIM, 1.0, LearnerConfig(batch_size=batch, precision=precision, parallel_update=parallel,
+                                                             policy_delay=policy_delay),
                 torch.device("cpu"),
             )
         agent = agents[batch]
@@ -126,9 +130,10 @@ def run(quick: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     procs, conns = {}, {}
     try:
-        for name, (precision, heap, parallel) in SIDES.items():
+        for name, (precision, heap, parallel, delay) in SIDES.items():
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_child, args=(child, precision, heap, parallel), name=f"learner-update-{name}", daemon=True)
+            p = ctx.Process(target=_child, args=(child, precision, heap, parallel, delay), name=f"learner-update-{name}",
+                            daemon=True)
             p.start()
             procs[name], conns[name] = p, parent
         results: dict[int, dict] = {}
@@ -168,6 +173,9 @@ def run(quick: bool = False) -> dict:
                 f"{results[batch]['wall']['parallel update']:.1f} updates per wall-second against "
                 f"{results[batch]['wall']['configured']:.1f} -> ratio "
                 f"{ratio(results[batch]['wall']['parallel update'], results[batch]['wall']['configured']):.2f}; "
+                f"with --policy-delay 2 {results[batch]['wall']['parallel + policy delay 2']:.1f} per wall-second -> "
+                f"ratio {ratio(results[batch]['wall']['parallel + policy delay 2'], results[batch]['wall']['parallel update']):.2f} "
+                "to the parallel update; "
                 "subnormal Adam moments "
                 f"{results[batch]['subnormal_share']:.0%}; page faults per update "
                 + ", ".join(f"{n} {results[batch]['faults_per_update'][n]:.0f}" for n in SIDES)
@@ -195,6 +203,8 @@ def run(quick: bool = False) -> dict:
         "wall_ratio": ratio(head["wall"]["configured"], head["wall"]["plain fp32"]),
         "parallel_update_wall": head["wall"]["parallel update"],
         "parallel_update_wall_ratio": ratio(head["wall"]["parallel update"], head["wall"]["configured"]),
+        "policy_delay_wall": head["wall"]["parallel + policy delay 2"],
+        "policy_delay_wall_ratio": ratio(head["wall"]["parallel + policy delay 2"], head["wall"]["parallel update"]),
         "faults_per_update": head["faults_per_update"],
         "load": load_note(),
     }

@@ -436,6 +436,11 @@ class LearnerConfig:
         "(the first, then every d on) the actor too; target averaging keeps its own schedule (--target-update-every). "
         "1: every update steps both (the reference).",
     )
+    actor_batch_size: int = _f(
+        0,
+        "Transitions of each batch that the actor's step uses: the batch's first k (its rows are drawn at random, so "
+        "a random subset); the critic's step uses all of them. 0: the whole batch (the reference).",
+    )
     parallel_update: bool = _f(
         False,
         "Compute each update's actor step and critic step at once, in two threads, both from the critic as it was "
@@ -522,6 +527,11 @@ class LearnerConfig:
             raise ConfigError("synergy_gradient: the analytic gradient needs synergy_reward 'joint'")
         if not 1 <= self.n_step <= MAX_N_STEP:
             raise ConfigError(f"n_step: must be in [1, {MAX_N_STEP}], got {self.n_step}")
+        if not 0 <= self.actor_batch_size <= self.batch_size:
+            raise ConfigError(f"actor_batch_size: must be in [0, batch_size = {self.batch_size}], got "
+                              f"{self.actor_batch_size}")
+        if self.actor_batch_size and self.synergy and self.synergy_gradient:
+            raise ConfigError("actor_batch_size: not with synergy_gradient (its bonus is computed on the whole batch)")
         if not 1 <= self.policy_delay <= MAX_POLICY_DELAY:
             raise ConfigError(f"policy_delay: must be in [1, {MAX_POLICY_DELAY}], got {self.policy_delay}")
         if self.n_step > 1 and self.synergy:

@@ -10,7 +10,8 @@ The math (baselines' HER defaults):
   L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2) [- mean(bonus(pi(s)))]
   target   = polyak * target + (1 - polyak) * online
 
-Delayed policy updates (TD3, `policy_delay` d): the critic steps at every update, the actor at the first and then
+A smaller actor batch (`actor_batch_size` k): the actor's step uses the batch's first k rows (a random subset),
+the critic's all of them. Delayed policy updates (TD3, `policy_delay` d): the critic steps at every update, the actor at the first and then
 every d-th only; the target averaging keeps its own schedule.
 
 The order of the two steps: by default the actor's loss uses the critic just updated on the same batch (the critic
@@ -173,6 +174,7 @@ class DDPG:
         if not step_actor:
             return UpdateResult(float(lc.detach()), self._actor_loss, float(q.detach().mean()))
 
+        obs_goal = self._actor_rows(obs_goal)
         pi = self.actor(obs_goal)
         # The actor's gradient flows through the critic's input only: skip the critic's weight gradients.
         self.critic.requires_grad_(False)
@@ -185,10 +187,16 @@ class DDPG:
         self._actor_loss = float(la.detach())
         return UpdateResult(float(lc.detach()), self._actor_loss, float(q.detach().mean()))
 
+    def _actor_rows(self, obs_goal: torch.Tensor) -> torch.Tensor:
+        """The rows the actor's step uses: the first actor_batch_size (0: all)."""
+        k = self.cfg.actor_batch_size
+        return obs_goal[:k] if 0 < k < len(obs_goal) else obs_goal
+
     def _actor_step(self, obs_goal: torch.Tensor) -> torch.Tensor:
         """The actor's step against the critic as it is (run while the critic's gradients are computed elsewhere):
         gradients of the actor's parameters only, so nothing is written to the critic's, and no module flag is
         touched that the other thread reads."""
+        obs_goal = self._actor_rows(obs_goal)
         pi = self.actor(obs_goal)
         la = actor_loss(self.critic(obs_goal, pi), pi, self.cfg.action_l2, self.max_action)
         params = list(self.actor.parameters())

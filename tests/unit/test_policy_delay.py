@@ -133,3 +133,52 @@ def test_parallel_critic_only_updates_take_the_target_from_the_worker_and_match_
         assert seen[0] == threading.current_thread().name and seen[1].startswith("ddpg-actor-step")
     finally:
         par.close()
+
+
+def _step_by_hand(agent: DDPG, og, a, r, nog, k: int, reference_order: bool) -> None:
+    """One update written out: the critic's step on the whole batch, the actor's on its first k rows, against the
+    critic before the update (the reference order) or after it (the default)."""
+    from learner.ddpg import actor_loss, critic_loss
+
+    def actor_grads():
+        pi = agent.actor(og[:k])
+        params = list(agent.actor.parameters())
+        la = actor_loss(agent.critic(og[:k], pi), pi, agent.cfg.action_l2, agent.max_action)
+        for p, g in zip(params, torch.autograd.grad(la, params), strict=True):
+            p.grad = g
+
+    if reference_order:
+        actor_grads()
+    agent.critic_opt.zero_grad(set_to_none=True)
+    critic_loss(agent.critic(og, a), agent.target(r, nog)).backward()
+    agent.critic_opt.step()
+    if not reference_order:
+        actor_grads()
+    agent.actor_opt.step()
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["default-order", "parallel-update"])
+def test_a_smaller_actor_batch_steps_the_actor_on_the_batch_s_first_rows_only(parallel):
+    """actor_batch_size k: the actor's step is the one on the batch's first k rows; the critic's uses all."""
+    torch.manual_seed(0)
+    small = DDPG(4, 3, 2, 1.0, LearnerConfig(hidden=32, layers=2, actor_batch_size=16, parallel_update=parallel),
+                 torch.device("cpu"))
+    by_hand = _agent(1)
+    try:
+        for i in range(2):
+            small.update(*_batch(i))
+            _step_by_hand(by_hand, *_batch(i), k=16, reference_order=parallel)
+        for x, y in zip(_snapshot(small.actor) + _snapshot(small.critic),
+                        _snapshot(by_hand.actor) + _snapshot(by_hand.critic), strict=True):
+            assert torch.equal(x, y)
+    finally:
+        small.close()
+
+
+def test_actor_batch_size_out_of_range_or_with_the_synergy_gradient_names_the_field():
+    LearnerConfig(batch_size=512, actor_batch_size=256).validate()
+    for bad in (-1, 513):
+        with pytest.raises(ConfigError, match=r"actor_batch_size: must be in \[0, batch_size = 512\]"):
+            LearnerConfig(batch_size=512, actor_batch_size=bad).validate()
+    with pytest.raises(ConfigError, match="actor_batch_size: not with synergy_gradient"):
+        LearnerConfig(actor_batch_size=128, synergy="est.pt", synergy_gradient=True).validate()
