@@ -142,6 +142,11 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     assert delayed["learner"].pop("policy_delay") == 2
     delayed["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
     assert delayed == deploy
+    layers2 = load_toml(recipes / "fetch_push_layers2.toml")  # and the one with 2 hidden layers
+    assert layers2["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
+    assert layers2["learner"].pop("layers") == 2
+    layers2["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
+    assert layers2 == deploy
     assert deploy["learner"].pop("n_step") == 3
     assert deploy == load_toml(recipes / "fetch_push_reference_order.toml")
     # FetchPickAndPlace's candidate: its deploy recipe with the FetchPush protocol's three changes, a shorter budget
