@@ -12,7 +12,7 @@ Seeds 1, 2, 3 by default (`--seeds`), run alternately (distributed, classic, nex
 medians, so one seed's lucky or late take-off does not decide. FetchReach's 95% comes at 1,500-4,000 env steps
 depending on the seed, far more than the distributed run's start-up changes, which is why one seed could not.
 Full mode adds FetchPush-v4 with the recipe in deploy/fetch_push.toml (2 actors, batch 512) to 0.5 and 0.9 (eval every
-10k steps, 20 episodes; about 20 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
+10k steps, 20 episodes; about 10 min on an idle 2-core machine, far longer on a busy one; see docs/results.md). With
 COOP_BENCH_PUSH_RUN_DIR=DIR the FetchPush numbers are read from an existing run's DIR/metrics.csv instead.
 
 The FetchPush protocol, for choosing a recipe (FetchPush's take-off varies from seed to seed, so one run cannot):

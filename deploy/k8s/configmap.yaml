@@ -22,11 +22,11 @@ metadata:
 data:
   recipe.toml: |
     # FetchPush-v4 with the baselines recipe at the effective batch of its 2-worker runs, the reference's normaliser
-    # and update order, and 3-step returns (docs/performance.md, the FetchPush protocol):
+    # and update order, 3-step returns and 2 hidden layers of 256 (docs/performance.md, the FetchPush protocol):
     #   coop train --config deploy/fetch_push.toml --run-dir runs/push
-    # Measured on a 2-core machine (protocol seeds 1-3, 2026-12-20): 90% eval success at 320k / 270k / 230k env steps,
-    # 20.6 / 17.1 / 14.4 min (the recipe before, benchmarks/recipes/fetch_push_reference_order.toml: 440k / 34.3,
-    # 390k / 29.0, 420k / 32.3 min).
+    # Measured on a 2-core machine (protocol seeds 1-3, 2026-12-20, the fourth run): 90% eval success at 220k / 200k /
+    # 240k env steps, 8.4 / 8.1 / 10.7 min (the recipe before, benchmarks/recipes/fetch_push_n_step3.toml, 3 hidden
+    # layers: 320k / 20.6, 270k / 17.1, 230k / 14.4 min).
     [run]
     actors = 2
     total_env_steps = 800000
@@ -44,6 +44,7 @@ data:
     samples_per_insert = 100.0
 
     [learner]
+    layers = 2  # hidden layers of the actor and the critic (the reference: 3)
     batch_size = 512
     normalizer_source = "episodes"  # each new transition counted once (after HER), not every training sample
     parallel_update = true  # the actor's and critic's steps from the same critic, in two threads

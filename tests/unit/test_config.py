@@ -116,9 +116,10 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     """The FetchPush protocol compares recipes on the same seeds, so each differs from the recipe before it in its
     named changes only: fetch_push_reference_order.toml is the recipe of 2026-12-19 with the reference's normaliser
     and update order, fetch_push_norm_episodes.toml the normaliser alone (to tell the two apart); the deploy recipe
-    is the reference-order one with 3-step returns, and fetch_push_n_step3.toml is the deploy recipe as the protocol
-    ran it (its budget cut to stop a losing seed sooner); fetch_push_policy_delay2.toml is the deploy recipe with
-    TD3's delayed policy updates."""
+    is the third run's (fetch_push_n_step3.toml: the reference-order one with 3-step returns) with 2 hidden layers,
+    fetch_push_layers2.toml the deploy recipe as the fourth run ran it (the protocol cuts a candidate's budget to stop
+    a losing seed sooner), and fetch_push_policy_delay2.toml the third run's recipe with TD3's delayed policy
+    updates."""
     from pathlib import Path
 
     from common.config import load_toml
@@ -132,30 +133,34 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     assert norm["learner"].pop("normalizer_source") == "episodes"
     assert norm == previous
     deploy = load_toml(recipes.parents[1] / "deploy" / "fetch_push.toml")
-    n3 = load_toml(recipes / "fetch_push_n_step3.toml")
-    assert n3["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
-    n3["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
-    assert n3 == deploy
-    # the delayed-policy candidate: the deploy recipe with policy_delay 2, a shorter budget
-    delayed = load_toml(recipes / "fetch_push_policy_delay2.toml")
-    assert delayed["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
+    budget = deploy["run"]["total_env_steps"]
+
+    def at_deploy_budget(recipe: dict) -> dict:
+        assert recipe["run"].pop("total_env_steps") < budget  # the protocol ran it with a shorter budget
+        recipe["run"]["total_env_steps"] = budget
+        return recipe
+
+    layers2 = at_deploy_budget(load_toml(recipes / "fetch_push_layers2.toml"))
+    assert layers2 == deploy  # the deploy recipe as the protocol's fourth run ran it
+    assert deploy["learner"].pop("layers") == 2
+    n3 = at_deploy_budget(load_toml(recipes / "fetch_push_n_step3.toml"))
+    assert n3 == deploy  # the third run's: 3 hidden layers
+    delayed = at_deploy_budget(load_toml(recipes / "fetch_push_policy_delay2.toml"))
     assert delayed["learner"].pop("policy_delay") == 2
-    delayed["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
-    assert delayed == deploy
-    layers2 = load_toml(recipes / "fetch_push_layers2.toml")  # and the one with 2 hidden layers
-    assert layers2["run"].pop("total_env_steps") < deploy["run"]["total_env_steps"]
-    assert layers2["learner"].pop("layers") == 2
-    layers2["run"]["total_env_steps"] = deploy["run"]["total_env_steps"]
-    assert layers2 == deploy
-    assert deploy["learner"].pop("n_step") == 3
-    assert deploy == load_toml(recipes / "fetch_push_reference_order.toml")
+    assert delayed == n3  # the delayed-policy screen: the third run's recipe with policy_delay 2
+    assert n3["learner"].pop("n_step") == 3
+    assert n3 == load_toml(recipes / "fetch_push_reference_order.toml")
     # FetchPickAndPlace's candidate: its deploy recipe with the FetchPush protocol's three changes, a shorter budget
     pick = load_toml(recipes.parents[1] / "deploy" / "fetch_pick_and_place.toml")
     cand = load_toml(recipes / "fetch_pick_and_place_n_step3.toml")
-    assert cand["run"].pop("total_env_steps") < pick["run"].pop("total_env_steps")
+    budget_pick = pick["run"].pop("total_env_steps")
+    assert cand["run"].pop("total_env_steps") < budget_pick
     for key, value in (("normalizer_source", "episodes"), ("parallel_update", True), ("n_step", 3)):
         assert cand["learner"].pop(key) == value
     assert cand == pick
+    cand2 = load_toml(recipes / "fetch_pick_and_place_layers2.toml")  # and with the fourth change alone
+    assert cand2["run"].pop("total_env_steps") < budget_pick and cand2["learner"].pop("layers") == 2
+    assert cand2 == pick
 
 
 def test_replay_request_limits_come_from_the_learner_config():
