@@ -150,17 +150,19 @@ def test_the_fetchpush_recipes_differ_from_the_previous_one_in_what_they_say_onl
     assert delayed == n3  # the delayed-policy screen: the third run's recipe with policy_delay 2
     assert n3["learner"].pop("n_step") == 3
     assert n3 == load_toml(recipes / "fetch_push_reference_order.toml")
-    # FetchPickAndPlace's candidate: its deploy recipe with the FetchPush protocol's three changes, a shorter budget
+    # FetchPickAndPlace: the deploy recipe is the 2-layer candidate as screened (its budget aside); the n-step
+    # candidate is the 3-layer recipe before it with the FetchPush protocol's three changes
     pick = load_toml(recipes.parents[1] / "deploy" / "fetch_pick_and_place.toml")
-    cand = load_toml(recipes / "fetch_pick_and_place_n_step3.toml")
     budget_pick = pick["run"].pop("total_env_steps")
+    layers2_pick = load_toml(recipes / "fetch_pick_and_place_layers2.toml")
+    assert layers2_pick["run"].pop("total_env_steps") < budget_pick
+    assert layers2_pick == pick
+    assert pick["learner"].pop("layers") == 2
+    cand = load_toml(recipes / "fetch_pick_and_place_n_step3.toml")
     assert cand["run"].pop("total_env_steps") < budget_pick
     for key, value in (("normalizer_source", "episodes"), ("parallel_update", True), ("n_step", 3)):
         assert cand["learner"].pop(key) == value
     assert cand == pick
-    cand2 = load_toml(recipes / "fetch_pick_and_place_layers2.toml")  # and with the fourth change alone
-    assert cand2["run"].pop("total_env_steps") < budget_pick and cand2["learner"].pop("layers") == 2
-    assert cand2 == pick
 
 
 def test_replay_request_limits_come_from_the_learner_config():
