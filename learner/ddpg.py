@@ -10,9 +10,9 @@ The math (baselines' HER defaults):
   L_actor  = -mean(Q(s, pi(s))) + action_l2 * mean((pi(s) / max_action)^2) [- mean(bonus(pi(s)))]
   target   = polyak * target + (1 - polyak) * online
 
-A smaller actor batch (`actor_batch_size` k): the actor's step uses the batch's first k rows (a random subset),
-the critic's all of them. Delayed policy updates (TD3, `policy_delay` d): the critic steps at every update, the actor at the first and then
-every d-th only; the target averaging keeps its own schedule.
+A smaller actor batch (`actor_batch_size` k): the actor's step uses the batch's first k rows (a random subset), the
+critic's all of them. Delayed policy updates (TD3, `policy_delay` d): the critic steps at every update, the actor at
+the first and then every d-th only; the target averaging keeps its own schedule.
 
 The order of the two steps: by default the actor's loss uses the critic just updated on the same batch (the critic
 step first); with `parallel_update` both losses use the critic as it was before the update (the reference's order:
@@ -213,7 +213,7 @@ class DDPG:
         critic's gradients here at the same time; the critic's weights change only after the actor's backward pass
         has used them (autograd would refuse the backward pass otherwise: the weights it saved were modified).
         `step_actor` False (policy_delay): the critic's step alone, its TD target computed in the worker thread
-        meanwhile the critic's forward pass runs here (the target networks are read only until the next update)."""
+        while the critic's forward pass runs here (the target networks are read only until the next update)."""
         actor_done = self._actor_worker.submit(self._actor_step, obs_goal) if step_actor else None
         target_done = None if step_actor else self._actor_worker.submit(self.target, rewards, next_obs_goal, discounts)
         try:
