@@ -39,7 +39,7 @@ SIDES = {  # name: (precision, keep_freed_heap + flush_denormals, parallel_updat
     "bf16 + flush + heap": ("bf16", True, False, 1),
     "plain fp32": ("fp32", False, False, 1),
     "parallel update": (None, True, True, 1),  # --parallel-update: two threads; compare its wall-clock rate
-    "parallel + policy delay 2": (None, True, True, 2),  # and --policy-delay 2 (deploy/fetch_push.toml's candidate)
+    "parallel + policy delay 2": (None, True, True, 2),  # and --policy-delay 2 (screened on FetchPush; not adopted)
 }
 DEAD_SHARE = 0.4
 SUBNORMAL_FLOOR = 5.605193857299268e-45  # where a run's stuck Adam moments sit (4 x the smallest subnormal)

@@ -1,5 +1,6 @@
-"""LearnerConfig.policy_delay: TD3's delayed policy updates. Every update steps the critic; the first and then every
-d-th steps the actor too, in the default order and with parallel_update alike; the phase survives a checkpoint."""
+"""The actor's cheaper steps. LearnerConfig.policy_delay, TD3's delayed policy updates: every update steps the critic,
+the first and then every d-th the actor too, in the default order and with parallel_update alike; the phase survives
+a checkpoint. LearnerConfig.actor_batch_size: the actor's step on the batch's first k rows only."""
 
 from __future__ import annotations
 
