@@ -116,6 +116,11 @@ class EnvConfig:
     controller: str = _f("", "robosuite: 'osc_position' (default, 4-D per arm like Fetch) or 'osc_pose'.")
     control_freq: int = _f(0, "robosuite: control frequency in Hz (0 = task default).")
     horizon: int = _f(0, "Episode length in steps (0 = task default).")
+    robosuite_step: str = _f(
+        "fast",
+        "robosuite: 'fast' (default: robosuite's own control law, OSC and gripper, computed without its per-substep "
+        "Python; the same dynamics, 4-6x cheaper) or 'native' (robosuite's env.step).",
+    )
     held_arms: str = _f(
         "",
         "robosuite: comma-separated arm indices held still (their action slices zeroed; the actions stored are the "
@@ -149,6 +154,8 @@ class EnvConfig:
         held = self.held_arm_indices()
         if held:
             opts["held_arms"] = held
+        if self.robosuite_step != "fast" and self.env.startswith("robosuite:"):
+            opts["robosuite_step"] = self.robosuite_step
         return opts
 
     def validate(self) -> None:
@@ -156,6 +163,10 @@ class EnvConfig:
             raise ConfigError("env: must name an environment")
         if self.horizon < 0 or self.control_freq < 0:
             raise ConfigError("horizon/control_freq: must be >= 0")
+        if self.robosuite_step not in ("fast", "native"):
+            raise ConfigError(f"robosuite_step: must be 'fast' or 'native', got {self.robosuite_step!r}")
+        if self.robosuite_step != "fast" and not self.env.startswith("robosuite:"):
+            raise ConfigError(f"robosuite_step: only robosuite environments have a robosuite step, not {self.env}")
         if self.held_arm_indices() and not self.env.startswith("robosuite:"):
             raise ConfigError(f"held_arms: only robosuite environments hold arms still, not {self.env}")
 

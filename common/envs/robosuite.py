@@ -31,6 +31,7 @@ from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec as GymEnvSpec
 
 from common.envs.quiet import quiet_robosuite_import
+from common.envs.robosuite_fast import FastStep
 from common.envs.robosuite_setup import (
     adjust_handle_start,
     adjust_lift_start,
@@ -42,6 +43,7 @@ from common.envs.robosuite_setup import (
 )
 
 TASKS = ("Lift", "TwoArmLift")
+ROBOSUITE_STEPS = ("fast", "native")  # `robosuite_step`: FastStep (common/envs/robosuite_fast.py) or robosuite's own
 DEFAULT_HORIZON = {"Lift": 100, "TwoArmLift": 100}
 DEFAULT_ROBOTS = {"Lift": ["Panda"], "TwoArmLift": ["Panda", "Panda"]}
 DISTANCE_THRESHOLD = 0.05
@@ -118,8 +120,9 @@ class RobosuiteGoalEnv(gym.Env):
     """A robosuite Lift / TwoArmLift task as a goal environment. Build it with `make_robosuite_env`.
 
     Attributes: `task`, `horizon` (episode length in steps), `distance_threshold`, `action_slices` (one `slice` of the
-    action vector per arm, arm order), `held_arms`, `n_arms`, `robosuite_env` (the underlying robosuite env) and
-    `observation_layout()` (the (name, slice) list of the flat observation vector).
+    action vector per arm, arm order), `held_arms`, `n_arms`, `robosuite_env` (the underlying robosuite env),
+    `robosuite_step` ("fast": `FastStep`, robosuite's control law without its per-substep Python; "native":
+    robosuite's own `env.step`) and `observation_layout()` (the (name, slice) list of the flat observation vector).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -137,6 +140,7 @@ class RobosuiteGoalEnv(gym.Env):
         render_width: int = 256,
         render_height: int = 256,
         seed: int | None = None,
+        robosuite_step: str = "fast",
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: unsupported {render_mode!r} (only 'rgb_array')")
@@ -172,6 +176,10 @@ class RobosuiteGoalEnv(gym.Env):
             self._held_mask[self.action_slices[i]] = True
 
         self._setup_references()
+        if robosuite_step not in ROBOSUITE_STEPS:
+            raise ValueError(f"robosuite_step: unknown {robosuite_step!r} (known: {', '.join(ROBOSUITE_STEPS)})")
+        self.robosuite_step = robosuite_step
+        self._fast = FastStep(rs_env) if robosuite_step == "fast" else None
         self._goal = np.zeros(self._goal_dim, dtype=np.float32)
         self._t = 0
         self._needs_reset = True
@@ -371,14 +379,22 @@ class RobosuiteGoalEnv(gym.Env):
         if self._needs_reset:
             raise RuntimeError("step() called before reset()")
         a = self.executed_action(action)
-        env = self.robosuite_env
-        env.step(a[self._rs_order])
-        env.sim.forward()  # lite_physics leaves kinematics one substep stale; refresh positions and velocities
+        self.step_robosuite(a[self._rs_order])
         self._t += 1
         obs = self._get_obs()
         info = self._info(obs)
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         return obs, reward, False, self._t >= self.horizon, info
+
+    def step_robosuite(self, rs_action: np.ndarray) -> None:
+        """One control step of the simulator with a robosuite-ordered action, on this env's `robosuite_step` path,
+        then an mj_forward (lite physics leaves kinematics one substep stale). The episode's step count is not
+        advanced (the scripted start motions use this too)."""
+        if self._fast is not None:
+            self._fast.step(rs_action)
+        else:
+            self.robosuite_env.step(rs_action)
+        self.robosuite_env.sim.forward()
 
     def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         r = self.compute_reward(obs["achieved_goal"], obs["desired_goal"], None)
@@ -442,6 +458,7 @@ def make_robosuite_env(
     held_arms: tuple[int, ...] = (),
     seed: int | None = None,
     render_mode: str | None = None,
+    robosuite_step: str = "fast",
     **extra: Any,
 ) -> RobosuiteGoalEnv:
     """Build robosuite `task` ("Lift" or "TwoArmLift") as a goal environment (see the module docstring).
@@ -453,7 +470,9 @@ def make_robosuite_env(
     forced to zero (the arm holds still; single-arm mode). `seed`: seeds robosuite's generator and the goal sampler
     (`reset(seed=k)` reseeds both). `render_mode="rgb_array"`: `render()` returns an HxWx3 uint8 frame (keywords
     render_camera, render_width, render_height; needs an off-screen GL, e.g. MUJOCO_GL=osmesa). `action_frame`:
-    "world" (default) or "base" (see `controller_configs`). Keywords of `TaskConfig` set goals and start states; any
+    "world" (default) or "base" (see `controller_configs`). `robosuite_step`: "fast" (default: robosuite's control law
+    computed by `FastStep` without robosuite's per-substep Python, the same dynamics) or "native" (robosuite's own
+    `env.step`); start poses and grasped starts use the same path. Keywords of `TaskConfig` set goals and start states; any
     other keyword goes to the robosuite task constructor (as `robosuite.make` would).
     """
     if task not in TASKS:
@@ -468,7 +487,7 @@ def make_robosuite_env(
     if horizon <= 0:
         raise ValueError(f"horizon: must be positive, got {horizon}")
     spec_kwargs = dict(task=task, robots=robots, controller=controller, control_freq=control_freq, horizon=horizon)
-    spec_kwargs.update(held_arms=tuple(held_arms), **extra)
+    spec_kwargs.update(held_arms=tuple(held_arms), robosuite_step=robosuite_step, **extra)
     config_keys = set(TaskConfig.__dataclass_fields__)
     config = TaskConfig(**{k: extra.pop(k) for k in list(extra) if k in config_keys})
     render = {k: extra.pop(k, v) for k, v in RENDER_DEFAULTS.items()}
@@ -508,6 +527,7 @@ def make_robosuite_env(
         config=config,
         render_mode=render_mode,
         seed=seed,
+        robosuite_step=robosuite_step,
         **render,
     )
     if task == "Lift" and config.lift_start_height is not None:

@@ -128,7 +128,6 @@ def drive_grip_sites(
     `tol` of its target; a step moves arm k by clip((target_k - site_k) / gain, -1, 1). With `stall` > 0 it also
     stops once every site that is not yet within `tol` moved less than `stall` in the last step (blocked: a finger on
     a handle bar). Returns (control steps taken, reached within `tol`)."""
-    rs = env.robosuite_env
     sites = [env._arm_refs[i]["site"] for i in arms]
     slices = [env.action_slices[i] for i in arms]
     action = np.zeros(env.action_space.shape[0])
@@ -146,7 +145,7 @@ def drive_grip_sites(
         err = np.reshape(targets(), (len(sites), 3)) - now
         for sl, e in zip(slices, err, strict=True):
             action[sl.start : sl.start + 3] = np.clip(e / gain, -1.0, 1.0)
-        rs.step(action[env._rs_order])
+        env.step_robosuite(action[env._rs_order])
     return max_steps, False
 
 
@@ -295,7 +294,7 @@ def scripted_grasp(
         for arm in arms:
             action[env.action_slices[arm].stop - 1] = 1.0  # close, arm still
         for _ in range(min(close_steps, left)):
-            env.robosuite_env.step(action[env._rs_order])
+            env.step_robosuite(action[env._rs_order])
     env.robosuite_env.sim.forward()
     return reached and left > close_steps
 
