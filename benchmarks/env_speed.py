@@ -1,5 +1,6 @@
 """Env steps/s per process with random actions: raw robosuite vs the coop-rl goal wrapper, Lift and TwoArmLift; and
-the wrapper with robosuite's action limits memoised (the default) against recomputed (robosuite as shipped).
+the wrapper with robosuite's action limits memoised (the default) against recomputed (robosuite as shipped); the
+wrapper on robosuite's own step (`robosuite_step="native"`; `python -m benchmarks robosuite_step` times the fast one).
 
 Both sides use the same controller (robosuite 1.5 BASIC composite, OSC_POSITION arms + GRIP grippers), 20 Hz,
 hard_reset=False, no renderer, no camera observations; episodes of the wrapper's default horizon, resets included
@@ -121,7 +122,7 @@ def run(quick: bool = False) -> dict:
         rng = np.random.default_rng(0)
         t0 = time.perf_counter()
         raw = _raw_env(task, horizon)
-        wrapped = make_robosuite_env(task, seed=0)
+        wrapped = make_robosuite_env(task, seed=0, robosuite_step="native")  # the fast step: benchmarks/robosuite_step
         details[f"{task}_make_s"] = round((time.perf_counter() - t0) / 2, 2)
         _time_raw(raw, warmup, horizon, rng)  # warm-up: first steps and numba-compiled helpers
         _time_wrapped(wrapped, warmup, rng)

@@ -392,7 +392,7 @@ class ReplayConfig:
 
 SNAPSHOT_MODES = ("auto", "on", "off")  # ReplayConfig.snapshot
 PRECISIONS = ("fp32", "bf16", "auto")  # LearnerConfig.precision; learner.networks.resolve_precision maps them
-SYNERGY_REWARDS = ("joint", "true-next")  # LearnerConfig.synergy_reward (learner/synergy.py)
+SYNERGY_REWARDS = ("joint", "true-next", "constant", "shuffled", "surprise")  # LearnerConfig.synergy_reward (learner/synergy.py)
 NORMALIZER_SOURCES = ("batches", "episodes")  # LearnerConfig.normalizer_source
 NORM_ROWS_PER_REPLY = 16384  # normaliser rows a learner with normalizer_source 'episodes' asks each reply for
 TWO_ARM_ENV_PREFIX = "robosuite:TwoArm"  # environments the synergy reward applies to
@@ -484,8 +484,11 @@ class LearnerConfig:
     synergy_weight: float = _f(0.1, "Synergy: lambda in r = r_ext + lambda * bonus.")
     synergy_reward: str = _f(
         "joint",
-        "Synergy: 'joint' (r_int = ||f_joint(s,a) - f_B(f_A(s,a_A),a_B)||, f_joint trained online) or 'true-next' "
-        "(r_int = ||f_B(f_A(s,a_A),a_B) - s'_object||).",
+        "Synergy: 'joint' (r_int = ||f_joint(s,a) - f_composed(s,a)||, f_joint trained online; f_composed = "
+        "f_A(s,a_A) + B's action effect on the state A leaves) or 'true-next' (r_int = ||f_composed(s,a) - "
+        "s'_object||); controls without compositional information: 'constant' (every bonus the batch mean of "
+        "joint's), 'shuffled' (joint's bonus of another transition of the batch), 'surprise' (r_int = "
+        "||f_joint(s,a) - s'_object||, plain curiosity).",
     )
     synergy_gradient: bool = _f(
         False, "Synergy ('joint' only): add the analytic term -lambda * r_int(s, pi(s)) / scale to the actor loss."

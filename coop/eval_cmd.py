@@ -41,6 +41,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--env", help="Environment id (default: the checkpoint's, or the run directory's config.toml).")
     p.add_argument("--horizon", type=int, default=0, help="Episode length override in steps (0: the env's default).")
     p.add_argument("--random", action="store_true", help="Uniformly random actions instead of a policy (baseline).")
+    p.add_argument("--robosuite-step", choices=("fast", "native"), default=None,
+                   help="robosuite envs: the fast step or robosuite's own (default: the run's or checkpoint's, else fast).")
     p.add_argument("--video", metavar="FILE.mp4", help="Render off-screen and write every episode to this mp4.")
     p.add_argument(
         "--camera",
@@ -141,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
         options = {}  # the checkpoint's options (robots, horizon, ...) belong to its own environment
     if args.horizon:
         options["horizon"] = args.horizon
+    if args.robosuite_step is not None:
+        if not env_id.startswith("robosuite:"):
+            raise ValueError(f"robosuite_step: only robosuite environments have a robosuite step, not {env_id}")
+        options["robosuite_step"] = args.robosuite_step
     if render:
         options["render_mode"] = "rgb_array"
         if args.camera:
@@ -154,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
     out_json = _out_json_path(args) if args.out_json is not None else None
     env = make_env(env_id, **options)
     video = None
+    step_path = getattr(env, "robosuite_step", None)  # robosuite envs: "fast" or "native"
     try:
         spec = env_spec(env)
         if policy is not None:
@@ -221,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
         **meta,
         "seed": args.seed,
         "horizon": spec.horizon,
+        **({"robosuite_step": step_path} if step_path else {}),
         "wall_s": round(time.monotonic() - t0, 3),
     }
     if args.video:

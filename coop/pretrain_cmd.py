@@ -55,6 +55,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=0, help="Episode length of the collection (0: the env's default).")
     p.add_argument("--robots", default="", help="robosuite robots, comma-separated (default: the task's).")
     p.add_argument("--controller", default="", help="robosuite controller (default: osc_position).")
+    p.add_argument("--robosuite-step", default="fast", choices=("fast", "native"),
+                   help="robosuite's control law computed without its per-substep Python (fast, default) or its own "
+                        "env.step (native).")
     return p
 
 
@@ -120,7 +123,12 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes == 0 and not args.from_hdf5:
         raise ValueError("episodes: 0 episodes and no --from-hdf5 file: no data to fit on")
     t0 = time.monotonic()
-    options = EnvConfig(env=args.env, robots=args.robots, controller=args.controller, horizon=args.horizon).env_options()
+    env_cfg = EnvConfig(
+        env=args.env, robots=args.robots, controller=args.controller, horizon=args.horizon,
+        robosuite_step=args.robosuite_step,
+    )
+    env_cfg.validate()
+    options = env_cfg.env_options()
 
     import torch
 

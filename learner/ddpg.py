@@ -256,6 +256,10 @@ class DDPG:
         """The critics' optimisers (one, or two with --twin-critics): what lr_critic sets."""
         return [self.critic_opt] + ([self.critic2_opt] if self.critic2_opt is not None else [])
 
+    def learning_rates(self) -> tuple[float, float]:
+        """The (lr_actor, lr_critic) in effect in the optimisers."""
+        return learning_rate(self.actor_opt), learning_rate(self.critic_opts()[0])
+
     def set_learning_rates(self, lr_actor: float, lr_critic: float) -> tuple[float, float]:
         """Set the optimisers' learning rates (Adam moments kept); returns the previous (lr_actor, lr_critic)."""
         old_actor = set_learning_rate(self.actor_opt, lr_actor)

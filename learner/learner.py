@@ -267,6 +267,7 @@ class Learner:
         eval_worker=None,
     ) -> None:
         self.run_cfg, self.env_cfg, self.cfg = cfgs["run"], cfgs["env"], cfgs["learner"]
+        self._actor_cfg = cfgs.get("actor")  # the actors' settings, for metrics.csv's schedule columns
         self.spec = spec
         self.source = source
         self.session = session
@@ -703,6 +704,7 @@ class Learner:
             "replay_rejected": self.status.rejected,
             "final": int(final),
             **self._synergy_columns(),
+            **self._schedule_columns(),
             "restarts": self._read_restarts(),
             **self._lag.take().columns(),
         }
@@ -711,6 +713,19 @@ class Learner:
         self.metrics.write(row)
         self._print_progress(row)
         self._rates_from = (now, self.env_steps, self.updates)
+
+    def _schedule_columns(self) -> dict:
+        """The settings in effect at the row: the optimisers' learning rates (as they are, a resumed schedule
+        included) and the actors' exploration and grasped-start share (their config with the --schedule phase's
+        changes applied, as the actors apply them from the env steps the weights carry)."""
+        lr_actor, lr_critic = self.agent.learning_rates()
+        out = {"lr_actor": lr_actor, "lr_critic": lr_critic}
+        actor = self._actor_cfg
+        scheduled = settings_at(self._phases, self.env_steps, "actor")
+        for key in ("noise_eps", "random_eps", "grasp_start_prob"):
+            base = getattr(actor, key, None) if actor is not None else None
+            out[key] = scheduled.get(key, base)
+        return out
 
     def _synergy_columns(self) -> dict:
         """The row's synergy columns over the updates since the previous row (all None when synergy is off)."""

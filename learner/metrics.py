@@ -41,6 +41,13 @@ METRICS_COLUMNS = [
     "policy_lag_mean",
     "policy_lag_max",
     "synergy_weight",  # synergy runs: the lambda in effect (--synergy-anneal-start/-steps), empty otherwise
+    # the settings in effect at the row (the --schedule visible in the data): the optimisers' learning rates, the
+    # actors' exploration noise, random-action share and share of grasped starts
+    "lr_actor",
+    "lr_critic",
+    "noise_eps",
+    "random_eps",
+    "grasp_start_prob",
 ]
 
 # metrics.csv column -> namespaced TensorBoard tag
@@ -68,6 +75,11 @@ TB_TAGS = {
     "policy_lag_min": "replay/policy_lag_min",
     "policy_lag_mean": "replay/policy_lag_mean",
     "policy_lag_max": "replay/policy_lag_max",
+    "lr_actor": "schedule/lr_actor",
+    "lr_critic": "schedule/lr_critic",
+    "noise_eps": "schedule/noise_eps",
+    "random_eps": "schedule/random_eps",
+    "grasp_start_prob": "schedule/grasp_start_prob",
 }
 
 

@@ -1,15 +1,27 @@
 """The synergy reward (Chitnis et al. 2020): a bonus for joint actions whose effect on the object the two single-arm
 models, chained, do not predict.
 
-    f_composed(s, a) = f_B(s with object <- f_A(s, a_A), a_B)              (f_A, f_B frozen, fitted beforehand)
+    s_A         = s with object <- f_A(s, a_A)                             (f_A, f_B frozen, fitted beforehand)
+    f_composed(s, a) = f_A(s, a_A) + f_B(s_A, a_B) - f_B(s_A, 0)            (B's effect on the state A leaves)
     joint:      r_int = || f_joint(s, a) - f_composed(s, a) ||             (f_joint trained online by the learner)
     true-next:  r_int = || f_composed(s, a) - s'_object ||
+    controls (no compositional information; f_joint trained as in joint):
+    constant:   every transition's bonus = the batch mean of the joint bonus (same size, no information)
+    shuffled:   the joint bonus of another transition of the same batch (a random permutation)
+    surprise:   r_int = || f_joint(s, a) - s'_object ||                    (f_joint's own error: plain curiosity)
     bonus       = clip(r_int / scale, 0, clip)       scale = running mean of r_int (normalise on), else 1
     r           = r_ext + lambda * bonus
     returns lie in [r_min / (1 - gamma), r_max / (1 - gamma)] with r in [-1, lambda * clip]: the TD clip range
 
 The norms are over the object state (``pot/pos``, ``pot/rot6``) in observation units. The joint form is
 differentiable in the action: the analytic actor term is -lambda * mean(r_int(s, pi(s)) / scale) (unclipped).
+
+Why the composition subtracts f_B(s_A, 0): each single-arm model predicts one whole control step, the object's own
+drift included (the constant-velocity prior adds v * dt). Chaining two of them, f_B(s_A, a_B), applies the step's
+drift twice, whatever velocities s_A carries (A's predicted velocity of a drifting pot is its velocity), so r_int
+would pay about ||v dt|| whenever the pot moves. B's contribution is instead its action's effect on s_A: f_B(s_A, a_B)
+minus f_B(s_A, 0) (B holding still, as the held arm of its training data did); with actions that touch nothing the
+composition predicts one step of drift (tests/unit/test_synergy.py).
 The math is in the functions below; `SynergyReward` holds the models, f_joint's optimiser and the running scale.
 """
 
@@ -25,7 +37,8 @@ from common.config import SYNERGY_REWARDS, ConfigError
 from learner.adam import make_adam
 from learner.forward_models import DELTA_EPS, IN_EPS, ForwardModel, load_estimators, model_layout
 
-REWARDS = SYNERGY_REWARDS  # "joint", "true-next"
+REWARDS = SYNERGY_REWARDS  # "joint", "true-next", and the controls "constant", "shuffled", "surprise"
+F_JOINT_REWARDS = ("joint", "constant", "shuffled", "surprise")  # the modes that train f_joint online
 SCALE_DECAY = 0.999  # running mean of r_int: an exponential average over about 1000 updates, bias-corrected
 SCALE_FLOOR = 1e-8
 JOINT_LR = 1e-3
@@ -38,10 +51,13 @@ def write_object_state(obs: torch.Tensor, index: torch.Tensor, values: torch.Ten
 
 
 def compose(f_a: ForwardModel, f_b: ForwardModel, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """f_B(f_A(s, a_A), a_B): A's predicted object state is written into s, then B is applied to it. Each model
-    reads only its own action slice (its `act_index`)."""
-    mid = write_object_state(obs, f_a.target_index, f_a(obs, actions))
-    return f_b(mid, actions)
+    """f_A(s, a_A) + f_B(s_A, a_B) - f_B(s_A, 0) with s_A = s with A's predicted object state written in: A's step
+    (drift included), then the change B's action makes to the state A leaves (without a second step of drift; see
+    the module docstring). Each model reads only its own action slice (its `act_index`)."""
+    pred_a = f_a(obs, actions)
+    mid = write_object_state(obs, f_a.target_index, pred_a)
+    idle = actions.index_fill(-1, f_b.act_index, 0.0)  # B's slice zeroed: B holds still
+    return pred_a + f_b(mid, actions) - f_b(mid, idle)
 
 
 def r_int_joint(pred_joint: torch.Tensor, pred_composed: torch.Tensor) -> torch.Tensor:
@@ -50,8 +66,18 @@ def r_int_joint(pred_joint: torch.Tensor, pred_composed: torch.Tensor) -> torch.
 
 
 def r_int_true_next(pred_composed: torch.Tensor, next_object: torch.Tensor) -> torch.Tensor:
-    """|| f_composed(s, a) - s'_object || per transition."""
+    """|| f_composed(s, a) - s'_object || per transition (also the surprise control's || f_joint - s'_object ||)."""
     return torch.linalg.vector_norm(pred_composed - next_object, dim=-1)
+
+
+def constant_bonus(bonus: torch.Tensor) -> torch.Tensor:
+    """The control that keeps the bonus's size and drops its information: every entry the batch mean."""
+    return torch.full_like(bonus, float(bonus.mean())) if bonus.numel() else bonus
+
+
+def shuffled_bonus(bonus: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """The control that keeps the bonus's distribution and drops its pairing with the transition: a permutation."""
+    return bonus[torch.randperm(bonus.numel(), generator=generator, device="cpu").to(bonus.device)]
 
 
 def ema_update(avg: float, weight: float, value: float, decay: float = SCALE_DECAY) -> tuple[float, float]:
@@ -159,11 +185,12 @@ class SynergyReward:
         device: torch.device | str = "cpu",
         source: str = "",
         loss: str = "l2",
+        seed: int = 0,
     ) -> None:
         if reward not in REWARDS:
             raise ValueError(f"synergy_reward: must be one of {', '.join(REWARDS)}, got {reward!r}")
-        if reward == "joint" and f_joint is None:
-            raise ValueError("synergy_reward: 'joint' needs an f_joint model")
+        if reward in F_JOINT_REWARDS and f_joint is None:
+            raise ValueError(f"synergy_reward: {reward!r} needs an f_joint model")
         if not torch.equal(f_a.target_index.cpu(), f_b.target_index.cpu()):
             raise ValueError("synergy: f_A and f_B predict different object-state entries")
         self.device = torch.device(device)
@@ -174,7 +201,8 @@ class SynergyReward:
         for m in (self.f_a, self.f_b):  # frozen during RL
             m.eval()
             m.requires_grad_(False)
-        self.f_joint = f_joint.to(self.device) if (f_joint is not None and reward == "joint") else None
+        self.f_joint = f_joint.to(self.device) if (f_joint is not None and reward in F_JOINT_REWARDS) else None
+        self.shuffle_rng = torch.Generator().manual_seed(int(seed))  # the shuffled control's permutations
         self.opt = None
         if self.f_joint is not None:
             if not torch.equal(self.f_joint.target_index.cpu(), f_a.target_index.cpu()):
@@ -219,7 +247,7 @@ class SynergyReward:
             raise ConfigError(f"synergy: {path} has no model for {', '.join(missing)} (models: {', '.join(est.models)})")
         f_a, f_b = est.models["arm0"], est.models["arm1"]
         f_joint = None
-        if reward == "joint":
+        if reward in F_JOINT_REWARDS:
             fields = est.metadata.get("fields", {})
             kw = {k: fields[k] for k in ("object_fields", "object_context", "arm_fields", "prior_dt") if k in fields}
             with torch.random.fork_rng(devices=[]):  # a seeded f_joint without moving the caller's generator
@@ -227,7 +255,8 @@ class SynergyReward:
                 f_joint = ForwardModel(model_layout(est.layout, est.action_slices, (0, 1), **kw), f_a.hidden, f_a.layers)
             f_joint.zero_output()  # f_joint starts as the no-change predictor, not as noise
         loss = str(est.metadata.get("fit", {}).get("loss", "l2"))
-        return cls(f_a, f_b, f_joint, reward, weight, normalize, clip, device=device, source=str(path), loss=loss)
+        return cls(f_a, f_b, f_joint, reward, weight, normalize, clip, device=device, source=str(path), loss=loss,
+                   seed=seed)
 
     # ---------------------------------------------------------------------------------------------- the reward
     def composed(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -235,9 +264,12 @@ class SynergyReward:
 
     @torch.no_grad()
     def bonus(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-        """The raw r_int [B] of each transition (no scaling, no clip, no gradient)."""
+        """The raw r_int [B] of each transition (no scaling, no clip, no gradient; the constant and shuffled
+        controls' r_int is joint's, their bonus is made from it)."""
+        if self.reward == "surprise":
+            return r_int_true_next(self.f_joint(obs, actions), next_obs[..., self.f_a.target_index])
         pred = self.composed(obs, actions)
-        if self.reward == "joint":
+        if self.f_joint is not None:
             return r_int_joint(self.f_joint(obs, actions), pred)
         return r_int_true_next(pred, next_obs[..., self.f_a.target_index])
 
@@ -286,13 +318,21 @@ class SynergyReward:
             return SynergyStep(r_int, self.scaled(r_int), math.nan)
         loss, pred_joint = self._train_joint(obs, actions, next_obs)
         with torch.no_grad():
-            r_int = r_int_joint(pred_joint, self.composed(obs, actions))
-        return SynergyStep(r_int, self.scaled(r_int), loss)
+            if self.reward == "surprise":
+                r_int = r_int_true_next(pred_joint, next_obs[..., self.f_a.target_index])
+            else:
+                r_int = r_int_joint(pred_joint, self.composed(obs, actions))
+        bonus = self.scaled(r_int)
+        if self.reward == "constant":
+            bonus = constant_bonus(bonus)
+        elif self.reward == "shuffled":
+            bonus = shuffled_bonus(bonus, self.shuffle_rng)
+        return SynergyStep(r_int, bonus, loss)
 
     def actor_term(self, obs: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
         """r_int(s, pi(s)) / scale per transition, differentiable in `pi` only (every model's weights are held:
         f_joint learns from its own loss alone). Joint mode only."""
-        if self.f_joint is None:
+        if self.reward != "joint":
             raise ValueError("synergy_gradient: the analytic gradient needs synergy_reward 'joint'")
         self.f_joint.requires_grad_(False)
         try:
@@ -308,7 +348,7 @@ class SynergyReward:
     # ---------------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         d = {"reward": self.reward, "scale_avg": self.scale_avg, "scale_weight": self.scale_weight,
-             "source": self.source}
+             "source": self.source, "shuffle_rng": self.shuffle_rng.get_state()}
         if self.f_joint is not None:
             d.update(
                 f_joint=self.f_joint.state_dict(),
@@ -322,6 +362,8 @@ class SynergyReward:
         if d.get("reward") != self.reward:
             raise ConfigError(f"synergy_reward: the checkpoint's synergy state is {d.get('reward')!r}, not {self.reward!r}")
         self.scale_avg, self.scale_weight = float(d["scale_avg"]), float(d["scale_weight"])
+        if "shuffle_rng" in d:
+            self.shuffle_rng.set_state(d["shuffle_rng"])
         if self.f_joint is not None:
             self.f_joint.load_state_dict(d["f_joint"])
             self.opt.load_state_dict(d["opt"])

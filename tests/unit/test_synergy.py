@@ -109,22 +109,60 @@ def _linear(model: ForwardModel, weight: torch.Tensor) -> None:
     model.net = nn.Sequential(lin)
 
 
-def test_compose_applies_f_a_then_f_b_and_each_reads_its_own_action_slice():
+class _ScaledByAction(nn.Module):
+    """x -> x[:, col] * x[:, :n_out]: a change of the object state proportional to it, scaled by one input (an
+    action entry): a model whose action's effect depends on the state it acts on."""
+
+    def __init__(self, col: int, n_out: int) -> None:
+        super().__init__()
+        self.col, self.n_out = col, n_out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, self.col : self.col + 1] * x[:, : self.n_out]
+
+
+def test_compose_applies_f_a_then_b_s_action_effect_on_the_state_a_leaves():
+    """f_composed = f_A(s, a_A) + f_B(s_A, a_B) - f_B(s_A, 0): A's step, then the change B's action makes to A's
+    predicted state; the order matters, and each model reads its own action slice."""
     f_a, f_b = arm_model(0), arm_model(1)
     n_in, n_out = f_a.in_dim, f_a.out_dim
-    # f_A: the object moves by arm 0's first action entry (every entry); f_B: the object state doubles.
+    # f_A: the object moves by arm 0's first action entry (every entry); f_B: the object state grows by arm 1's
+    # first action entry times itself (its effect depends on where A left the object).
     wa = torch.zeros(n_out, n_in)
     wa[:, len(f_a.layout.obs_index)] = 1.0
-    wb = torch.zeros(n_out, n_in)
-    wb[:, :n_out] = torch.eye(n_out)  # the object state comes first in x
     _linear(f_a, wa)
-    _linear(f_b, wb)
+    f_b.net = nn.Sequential(_ScaledByAction(len(f_b.layout.obs_index), n_out))  # the object state comes first in x
     obs, act, _ = batch(8)
+    obs[:, POT] = obs[:, POT].clamp(-4, 4)  # inside the input clip
     s = obs[:, POT]
     with torch.no_grad():
         got = compose(f_a, f_b, obs, act)
-        torch.testing.assert_close(got, 2.0 * (s + act[:, :1]))  # f_B(f_A(s)); the other order gives 2s + a
-        assert not torch.allclose(compose(f_b, f_a, obs, act), got)
+        mid = s + act[:, :1]
+        torch.testing.assert_close(got, mid + act[:, 4:5] * mid)  # A, then B's effect on A's result
+        assert not torch.allclose(compose(f_b, f_a, obs, act), got)  # B first: (s + a_B s) + a_A
+
+
+def test_composition_predicts_one_step_of_drift_for_a_moving_pot_that_no_arm_touches():
+    """Models with the constant-velocity prior and no learned change (a pot coasting, arms acting elsewhere): each
+    single-arm model predicts s + v dt, and so does the composition; chaining the models' whole steps, f_B(s_A, a_B),
+    would predict two steps of drift (s + 2 v dt), paying r_int = ||v dt|| for motion no arm caused."""
+    dt = 0.05
+    f_a, f_b = (ForwardModel(model_layout(LAYOUT, ACTION_SLICES, (arm,), prior_dt=dt)) for arm in (0, 1))
+    for m in (f_a, f_b):
+        m.zero_output()
+    obs, act, _ = batch(16, seed=3)
+    layout = {name: slice(start, stop) for name, start, stop in LAYOUT}
+    obs[:, layout["pot/angvel"]] = 0.0  # a sliding pot: position drift only
+    v = obs[:, layout["pot/linvel"]]
+    pos = layout["pot/pos"]
+    with torch.no_grad():
+        one_step = obs[:, POT].clone()
+        one_step[:, : pos.stop - pos.start] += v * dt
+        torch.testing.assert_close(f_a(obs, act), one_step)
+        torch.testing.assert_close(compose(f_a, f_b, obs, act), one_step)
+        chained = f_b(obs.index_copy(-1, f_a.target_index, f_a(obs, act)), act)
+        torch.testing.assert_close(r_int_joint(chained, compose(f_a, f_b, obs, act)),
+                                   torch.linalg.vector_norm(v * dt, dim=-1))
 
 
 def test_each_model_ignores_the_other_arms_action_and_the_composition_sees_both():
@@ -144,10 +182,12 @@ def test_each_model_ignores_the_other_arms_action_and_the_composition_sees_both(
         base = compose(f_a, f_b, obs, act)
         assert not torch.allclose(compose(f_a, f_b, obs, other), base)
         assert not torch.allclose(compose(f_a, f_b, obs, mine), base)
-        # by hand: A's prediction written into s, then B
+        # by hand: A's prediction written into s, then B's action's effect there (B holding still as the base)
         mid = obs.clone()
         mid[:, POT] = f_a(obs, act)
-        torch.testing.assert_close(base, f_b(mid, act))
+        idle = act.clone()
+        idle[:, 4:] = 0.0
+        torch.testing.assert_close(base, f_a(obs, act) + f_b(mid, act) - f_b(mid, idle))
 
 
 # ------------------------------------------------------------------------------------------------------ r_int
@@ -199,6 +239,50 @@ def test_true_next_bonus_is_the_composed_models_error():
     torch.testing.assert_close(syn.bonus(obs, act, nxt), expected)
     with pytest.raises(ValueError, match="synergy_gradient"):
         syn.actor_term(obs, act)
+
+
+@pytest.mark.parametrize("reward", ["constant", "shuffled", "surprise"])
+def test_the_controls_train_f_joint_and_pay_a_bonus_without_compositional_information(reward):
+    """constant: every transition gets the batch mean of joint's bonus; shuffled: joint's bonuses permuted within
+    the batch; surprise: r_int is f_joint's own error against the true next object state. Each trains f_joint as
+    joint does, and none has the analytic gradient."""
+    import copy
+
+    make = lambda kind: SynergyReward(arm_model(0), arm_model(1, 1), joint_model(), reward=kind, normalize=False,  # noqa: E731
+                                      clip=0.0, seed=5)
+    syn, joint = make(reward), make("joint")
+    for m in (syn, joint):  # a non-trivial f_joint, identical in both
+        with torch.no_grad():
+            m.f_joint.delta_std.fill_(0.3)
+    obs, act, nxt = batch(64, seed=4)
+    before = copy.deepcopy(syn.f_joint)
+    step, ref = syn.update(obs, act, nxt), joint.update(obs, act, nxt)
+    fj = syn.f_joint
+    before.set_normalizers(fj.in_mean, fj.in_std, fj.delta_mean, fj.delta_std)  # they take in the batch first
+    assert np.isfinite(step.joint_loss) and step.joint_loss == pytest.approx(ref.joint_loss)
+    assert any(not torch.equal(p, q) for p, q in zip(before.parameters(), fj.parameters(), strict=True))  # stepped
+    if reward == "constant":
+        torch.testing.assert_close(step.r_int, ref.r_int)
+        torch.testing.assert_close(step.bonus, torch.full_like(ref.bonus, float(ref.bonus.mean())))
+    elif reward == "shuffled":
+        torch.testing.assert_close(step.r_int, ref.r_int)
+        assert not torch.equal(step.bonus, ref.bonus)
+        torch.testing.assert_close(step.bonus.sort().values, ref.bonus.sort().values)
+    else:
+        with torch.no_grad():
+            expected = torch.linalg.vector_norm(before(obs, act) - nxt[:, POT], dim=-1)
+        torch.testing.assert_close(step.r_int, expected)
+        assert not torch.allclose(step.r_int, ref.r_int)
+    with pytest.raises(ValueError, match="synergy_gradient"):
+        syn.actor_term(obs, act)
+
+
+def test_the_shuffled_control_is_seeded_and_resumes_its_permutations():
+    a = SynergyReward(arm_model(0), arm_model(1, 1), joint_model(), reward="shuffled", seed=3)
+    b = SynergyReward(arm_model(0), arm_model(1, 1), joint_model(), reward="shuffled", seed=3)
+    a.update(*batch(32, seed=1))
+    b.load_state_dict(a.state_dict())
+    torch.testing.assert_close(a.update(*batch(32, seed=2)).bonus, b.update(*batch(32, seed=2)).bonus)
 
 
 def test_running_scale_and_clip():
