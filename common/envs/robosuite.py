@@ -383,18 +383,20 @@ class RobosuiteGoalEnv(gym.Env):
         self._t += 1
         obs = self._get_obs()
         info = self._info(obs)
-        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        reward = info["is_success"] - 1.0  # compute_reward's sparse -1 / 0, computed once in _info
         return obs, reward, False, self._t >= self.horizon, info
 
     def step_robosuite(self, rs_action: np.ndarray) -> None:
         """One control step of the simulator with a robosuite-ordered action, on this env's `robosuite_step` path,
-        then an mj_forward (lite physics leaves kinematics one substep stale). The episode's step count is not
-        advanced (the scripted start motions use this too)."""
+        then the kinematics refreshed (lite physics leaves them one substep stale; native: mj_forward, fast: the
+        kinematic part of it, `FastStep.refresh`). The episode's step count is not advanced (the scripted start
+        motions use this too)."""
         if self._fast is not None:
             self._fast.step(rs_action)
+            self._fast.refresh()
         else:
             self.robosuite_env.step(rs_action)
-        self.robosuite_env.sim.forward()
+            self.robosuite_env.sim.forward()
 
     def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         r = self.compute_reward(obs["achieved_goal"], obs["desired_goal"], None)

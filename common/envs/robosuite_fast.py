@@ -218,9 +218,11 @@ def osc_goal(
     frame ("world", or "base": the arm base's frame, `controller.origin_pos` / `origin_ori`)."""
     from robosuite.utils import transform_utils as T
 
-    use_ori = bool(controller.use_ori)
-    rotation = T.quat2mat(T.axisangle2quat(scaled_delta[3:6] if use_ori else np.zeros(3)))
-    if controller.input_ref_frame == "world":
+    world = controller.input_ref_frame == "world"
+    if not controller.use_ori and world:  # robosuite's rotation of a zero delta is the identity, exactly
+        return ref_pos + scaled_delta[0:3], ref_ori
+    rotation = T.quat2mat(T.axisangle2quat(scaled_delta[3:6] if controller.use_ori else np.zeros(3)))
+    if world:
         return ref_pos + scaled_delta[0:3], np.dot(rotation, ref_ori)
     # "base": robosuite's world_to_origin_frame / goal_origin_to_eef_pose, then back to the world at run time
     origin = T.make_pose(controller.origin_pos, controller.origin_ori)
@@ -238,7 +240,7 @@ def scale_action(action: np.ndarray, in_min, in_max, out_min, out_max) -> np.nda
     scale = abs(out_max - out_min) / abs(in_max - in_min)
     out_mid = (out_max + out_min) / 2.0
     in_mid = (in_max + in_min) / 2.0
-    return (np.clip(action, in_min, in_max) - in_mid) * scale + out_mid
+    return (np.minimum(np.maximum(action, in_min), in_max) - in_mid) * scale + out_mid  # np.clip, cheaper
 
 
 def grip_command(formatted: np.ndarray, controller: Any, ctrl_low: np.ndarray, ctrl_high: np.ndarray) -> np.ndarray:
@@ -427,3 +429,13 @@ class FastStep:
             self.control()
             mujoco.mj_step2(m, d)
         env.cur_time += env.control_timestep
+
+    def refresh(self) -> None:
+        """Positions, orientations and velocities of every body and site for the state the step left (lite physics
+        leaves them one substep stale): MuJoCo's kinematics, com positions and com velocities, what the goal env's
+        observations, success checks and scripted motions read. mj_forward would also run collisions and the
+        constraint solver, which change no state the next step reads (the same trajectory, bit for bit)."""
+        m, d = self.m, self.d
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)

@@ -14,7 +14,6 @@ import pytest
 
 from common.envs import make_env
 from common.envs.robosuite_fast import FastStep, matmul, opspace_inverse, spd_inverse
-from common.envs.robosuite_setup import scripted_grasp
 
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -67,13 +66,20 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("contact", [False, True], ids=["free", "contact"])
-@pytest.mark.parametrize("task,controller,frame", CASES, ids=["-".join(c) for c in CASES])
+# With contact: grasped starts (the scripted grasp drives in world axes, so world-frame cases only).
+SUBSTEP_CASES = [(*c, False) for c in CASES] + [(*c, True) for c in CASES if c[2] == "world"]
+
+
+@pytest.mark.parametrize(
+    "task,controller,frame,contact", SUBSTEP_CASES,
+    ids=["-".join(c[:3]) + ("-contact" if c[3] else "-free") for c in SUBSTEP_CASES],
+)
 def test_substep_commands_equal_robosuites(task, controller, frame, contact):
     """Two substeps (the policy step's, then one with the goal held) from 12 random states each: every actuator
     command within a relative 1e-9 of robosuite's (absolute 1e-9 N m near zero). With `contact`, episodes start
     grasped and the states are checked to have the hands touching something."""
-    env = make_env(f"robosuite:{task}", controller=controller, action_frame=frame, seed=0, robosuite_step="native")
+    env = make_env(f"robosuite:{task}", controller=controller, action_frame=frame, seed=0, robosuite_step="native",
+                   grasp_start_prob=1.0 if contact else 0.0)
     fast = FastStep(env.robosuite_env)
     m, d = env._m, env._d
     rng = np.random.default_rng(7)
@@ -81,8 +87,6 @@ def test_substep_commands_equal_robosuites(task, controller, frame, contact):
     try:
         for trial in range(12):
             env.reset(seed=trial)
-            if contact:
-                assert scripted_grasp(env, max_steps=60, close_steps=6), "the grasped start did not close"
             for _ in range(int(rng.integers(0, 4))):
                 env.step(rng.uniform(-1.0, 1.0, env.action_space.shape))
             for arm in fast.arms:  # a random joint state around the episode's (small where the hands must stay on)
