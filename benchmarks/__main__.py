@@ -97,6 +97,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", default=None, help="Environment, for benchmarks that take one (time_to_success).")
     parser.add_argument("--config", default=None, help="A recipe (coop train TOML), for benchmarks that take one.")
     parser.add_argument("--baseline-config", default=None, help="The recipe to compare against, on the same seeds.")
+    parser.add_argument("--arms", nargs="+", default=None,
+                        help="synergy_ablation: the arms (extrinsic joint constant shuffled surprise true-next).")
+    parser.add_argument("--budget", type=int, default=None, help="synergy_ablation: env steps per run.")
+    parser.add_argument("--runs", default=None,
+                        help="synergy_ablation: summarise the finished runs under this directory, without training.")
     args = parser.parse_args(argv)
     if args.list:
         found, errors = discover()
@@ -120,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         if "seeds" not in inspect.signature(module.run).parameters:
             parser.error(f"{args.name} takes no --seeds")
         kwargs["seeds"] = args.seeds
-    for opt in ("env", "config", "baseline_config"):
+    for opt in ("env", "config", "baseline_config", "arms", "budget", "runs"):
         if getattr(args, opt) is not None:
             if opt not in inspect.signature(module.run).parameters:
                 parser.error(f"{args.name} takes no --{opt.replace('_', '-')}")

@@ -130,14 +130,10 @@ def _policy_success(kind: str, checkpoint: str, episodes: int) -> tuple[int, int
     return successes, episodes
 
 
-def _wilson(k: int, n: int) -> tuple[float, float]:
-    from common.evaluation import EvalResult
-
-    return EvalResult(n, k, 0.0).wilson_interval()
-
-
 def run(quick: bool = False) -> dict:
     import logging
+
+    from common.evaluation import EvalResult
 
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     part_eps, random_eps = (4, 30) if quick else (20, 200)
@@ -167,7 +163,7 @@ def run(quick: bool = False) -> dict:
         episodes = 20 if quick else 100
         res = {kind: _policy_success(kind, checkpoint, episodes) for kind in ("native", "fast")}
         for kind, (k, n) in res.items():
-            lo, hi = _wilson(k, n)
+            lo, hi = EvalResult(n, k, 0.0).wilson_interval()
             out[f"policy_success_{kind}"] = k / n
             out[f"policy_success_{kind}_ci"] = [round(lo, 3), round(hi, 3)]
             print(f"policy {checkpoint}: {kind}: {k}/{n} fresh episodes, 95% CI [{lo:.3f}, {hi:.3f}]", flush=True)

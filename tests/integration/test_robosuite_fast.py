@@ -123,6 +123,8 @@ def test_substep_commands_equal_robosuites(task, controller, frame, contact):
     else:
         assert touching <= 6, f"{touching} of 12 'free' states had the hands in contact"
     assert worst < 1e-9
+    print(f"{task} {controller} {frame} {'contact' if contact else 'free'}: worst relative difference {worst:.2g}, "
+          f"{touching}/12 states touching")
 
 
 def test_a_whole_fast_step_is_robosuites_step_without_contact():
@@ -160,6 +162,8 @@ def test_a_whole_fast_step_is_robosuites_step_without_contact():
         moved = np.max(np.abs(native[-1] - native[0]))
         assert moved > 0.1, f"{task}: the arms hardly moved ({moved})"
         np.testing.assert_allclose(ours, native, rtol=0, atol=1e-6)
+        print(f"{task}: 100 steps without contact, largest state difference {np.max(np.abs(ours - native)):.2g} "
+              f"(the arms moved up to {moved:.2f})")
 
 
 def test_the_env_runs_both_paths_and_names_them():

@@ -1,0 +1,93 @@
+"""The synergy ablation's figures and its summary of kept run directories (benchmarks/synergy_ablation.py), on
+hand-made runs: no training."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.synergy_ablation import area_under, collect, steps_to, summarise, verdict, wilson
+from learner.metrics import METRICS_COLUMNS
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_steps_to_and_the_area_under_a_step_curve():
+    pts = [(10_000.0, 0.0), (20_000.0, 0.3), (30_000.0, 0.6), (40_000.0, 0.9)]
+    assert steps_to(pts, 0.25) == 20_000 and steps_to(pts, 0.6) == 30_000 and math.isnan(steps_to(pts, 0.95))
+    # held values: 0 on [0, 20k), 0.3 on [20k, 30k), 0.6 on [30k, 40k), 0.9 on [40k, 50k]
+    assert area_under(pts, 50_000) == pytest.approx((0.3 + 0.6 + 0.9) * 10_000 / 50_000)
+    assert area_under(pts, 25_000) == pytest.approx(0.3 * 5_000 / 25_000)
+
+
+def test_wilson_interval_hand_checked():
+    lo, hi = wilson(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+    assert wilson(0, 100)[0] == 0.0 and wilson(100, 100)[1] == pytest.approx(1.0)
+
+
+def _fake_run(root: Path, arm: str, seed: int, curve: list[tuple[int, float]], successes: int, finished=True) -> None:
+    d = root / f"{arm}-s{seed}"
+    d.mkdir(parents=True)
+    (d / "config.toml").write_text(f'[run]\nseed = {seed}\ntotal_env_steps = 40000\ncode_version = "abc123"\n')
+    with open(d / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=METRICS_COLUMNS)
+        w.writeheader()
+        for steps, success in curve:
+            w.writerow({"env_steps": steps, "eval_success": success, "wall_time_s": steps / 100})
+            w.writerow({"env_steps": steps + 500, "eval_success": "", "wall_time_s": steps / 100 + 5})
+    if finished:
+        (d / "eval.json").write_text(json.dumps({"successes": successes, "episodes": 100, "success_rate": successes / 100}))
+
+
+@pytest.fixture
+def kept(tmp_path):
+    for seed in (1, 2, 3):
+        _fake_run(tmp_path, "extrinsic", seed, [(10_000, 0.0), (20_000, 0.1), (40_000, 0.2)], 15 + seed)
+        _fake_run(tmp_path, "joint", seed, [(10_000, 0.2), (20_000, 0.5), (40_000, 0.85)], 80 + seed)
+        _fake_run(tmp_path, "constant", seed, [(10_000, 0.2), (20_000, 0.5), (40_000, 0.8)], 78 + seed)
+    _fake_run(tmp_path, "joint", 4, [(10_000, 0.9)], 99, finished=False)  # no eval.json: not counted
+    (tmp_path / "notes").mkdir()  # not a run directory
+    return tmp_path
+
+
+def test_the_summary_reads_finished_runs_only_and_decides(kept, tmp_path):
+    by_arm = collect(kept)
+    assert sorted(by_arm) == ["constant", "extrinsic", "joint"]
+    assert sorted(r["seed"] for r in by_arm["joint"]) == [1, 2, 3]
+    out = summarise(by_arm, plot_path=tmp_path / "plot.png")
+    assert (tmp_path / "plot.png").stat().st_size > 1000
+    joint, ext = out["arms"]["joint"], out["arms"]["extrinsic"]
+    assert joint["final_success_median"] == pytest.approx(0.82) and ext["final_success_median"] == pytest.approx(0.17)
+    assert (out["value"], out["baseline"]) == (joint["final_success_median"], ext["final_success_median"])
+    assert joint["env_steps_to_50"] == {"median": 20_000, "min": 20_000, "max": 20_000, "reached": 3, "of": 3}
+    assert joint["env_steps_to_80"]["median"] == 40_000 and ext["env_steps_to_25"]["reached"] == 0
+    assert joint["auc"]["median"] > ext["auc"]["median"]
+    assert out["code_versions"] == ["abc123"] and out["budget"] == 40_000
+    assert "joint beats extrinsic" in out["verdict"] and "joint cannot be told from constant" in out["verdict"]
+
+
+def test_verdict_says_behind_when_synergy_hurts():
+    arms = {
+        "joint": {"final_success_pooled": 0.2, "final_success_pooled_ci": [0.15, 0.25], "seeds": [1, 2, 3]},
+        "extrinsic": {"final_success_pooled": 0.6, "final_success_pooled_ci": [0.55, 0.65], "seeds": [1, 2, 3]},
+    }
+    assert "joint is behind extrinsic" in verdict(arms)
+
+
+def test_the_command_summarises_kept_runs_without_training(kept):
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks", "synergy_ablation", "--runs", str(kept)],
+        capture_output=True, text=True, timeout=120, cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert last["bench"] == "synergy_ablation" and set(last["arms"]) == {"extrinsic", "joint", "constant"}
+    assert last["arms"]["joint"]["final_success_median"] == pytest.approx(0.82)
+    assert isinstance(last["verdict"], str) and last["verdict"]
