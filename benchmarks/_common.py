@@ -429,7 +429,7 @@ def run_coop_train(flags: list[str], timeout_s: float, bench: str, keep_dir: boo
     rows = read_metrics(run_dir / "metrics.csv") if (run_dir / "metrics.csv").exists() else []
     offset = float("nan")
     try:
-        import tomllib
+        from common.compat import tomllib
 
         launched = float(tomllib.loads((run_dir / "config.toml").read_text()).get("run", {}).get("launch_time", 0.0))
         offset = launched - t0_unix if launched > 0 else offset

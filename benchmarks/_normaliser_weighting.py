@@ -40,9 +40,9 @@ def once_statistics(arrays: dict[str, np.ndarray], replay_k: int, clip_obs: floa
 
 
 def table(run_dir: Path) -> list[dict]:
-    import tomllib
     import torch
 
+    from common.compat import tomllib
     from common.normalizer import Normalizer
     from replay_server.snapshot import read_snapshot
 

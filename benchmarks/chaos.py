@@ -108,7 +108,7 @@ def _final_success(run_dir: Path) -> float:
 
 
 def _chaos_run(run_dir: Path, total: int, seed: int, rng: np.random.Generator) -> dict:
-    import tomllib
+    from common.compat import tomllib
 
     out_path = run_dir.parent / "chaos.out"
     proc = _train(run_dir, _flags(total, seed), out_path)

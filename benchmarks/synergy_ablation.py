@@ -137,8 +137,7 @@ def run_dir_name(arm: str, seed: int) -> str:
 
 def read_run(run_dir: Path) -> dict | None:
     """A finished run's record (None where eval.json is missing: not finished)."""
-    import tomllib
-
+    from common.compat import tomllib
     from learner.metrics import read_metrics
 
     if not (run_dir / "eval.json").exists():

@@ -183,7 +183,7 @@ def spread(xs: list[float]) -> dict:
 def push_budget(recipe: Path) -> int:
     """The env-step budget of one protocol run: the recipe's `[run] total_env_steps` where it sets one (a candidate
     may cut it to stop a losing seed sooner), else PUSH_BUDGET."""
-    import tomllib
+    from common.compat import tomllib
 
     return int(tomllib.loads(recipe.read_text()).get("run", {}).get("total_env_steps", PUSH_BUDGET))
 
@@ -209,8 +209,7 @@ def push_seed(seed: int, recipe: Path, budget: int | None = None) -> dict:
 
 def push_seed_from_dir(run_dir: Path) -> dict:
     """`push_seed`'s figures of a finished run directory (wall time from its launch)."""
-    import tomllib
-
+    from common.compat import tomllib
     from learner.metrics import read_metrics
 
     cfg = tomllib.loads((run_dir / "config.toml").read_text())

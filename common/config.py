@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import tomli_w
-import tomllib
 
+from common.compat import tomllib
 from common.messages import MAX_ACTOR_ID, MAX_N_STEP
 from common.schedule import Phase, ScheduleError, keys_used, parse_schedule
 

@@ -289,8 +289,7 @@ def test_a_stray_stop_does_not_end_the_run(tmp_path):
     """A Control 'stop' from someone else than the learner ends the replay server and the actor with status 0 before
     the learner has finished: `coop train` treats them as dead, restarts them, and the run reaches its budget. (An
     open run: with per-run credentials, the default, no one but the learner may send a stop at all: test_trust.)"""
-    import tomllib
-
+    from common.compat import tomllib
     from common.config import ZenohConfig
     from common.messages import Control, key_control
     from common.transport import open_session

@@ -6,9 +6,9 @@ import csv
 import json
 
 import pytest
-import tomllib
 import torch
 
+from common.compat import tomllib
 from learner.metrics import read_metrics
 from tests.e2e.helpers import coop, final_row, processes_mentioning
 

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import tomllib
-
+from common.compat import tomllib
 from learner.metrics import read_metrics
 from tests.e2e.helpers import coop, final_row, processes_mentioning
 

@@ -19,9 +19,9 @@ import threading
 import msgpack
 import numpy as np
 import pytest
-import tomllib
 import zenoh
 
+from common.compat import tomllib
 from common.config import ZenohConfig
 from common.messages import (
     BatchRequest,

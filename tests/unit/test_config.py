@@ -75,7 +75,7 @@ def test_held_arms_flag_toml_and_env_options():
 
 
 def test_resolved_config_round_trips_through_toml(tmp_path):
-    import tomllib
+    from common.compat import tomllib
 
     c = resolve(["run", "env", "zenoh", "actor", "replay", "learner"])
     text = to_toml(c)

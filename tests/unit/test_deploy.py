@@ -15,9 +15,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
-import tomllib
 import yaml
 
+from common.compat import tomllib
 from common.config import load_toml, resolve
 from coop.cli import COMPONENT_SECTIONS, build_parser
 
