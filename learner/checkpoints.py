@@ -10,11 +10,17 @@ Layout of RUN_DIR/checkpoints/::
 Every file is written with `common.durable.atomic_write` (temporary file, fsync, rename, fsync of the directory): a
 learner killed mid-write leaves the previous file intact. `load_newest` reads latest.pt and, when it is unreadable
 (truncated, corrupt, missing keys), falls back to the newest readable numbered checkpoint, saying so.
+
+Every checkpoint file is read with ``torch.load(weights_only=True)`` (`load_plain`): a `.pt` from elsewhere (a shared
+file handed to `coop eval --checkpoint`, a resumed run on shared storage) cannot run code when read. So what is
+written holds tensors, lists, tuples, dicts, strings and numbers only: the numpy RNG state travels as a dict of plain
+values (`rng_state`), never as numpy objects; a file that holds anything else is refused, naming it.
 """
 
 from __future__ import annotations
 
 import io
+import pickle
 import random
 import re
 from collections.abc import Callable
@@ -57,11 +63,27 @@ class Cadence:
 
 
 # ------------------------------------------------------------------------------------------------------ RNG states
+def numpy_rng_state() -> dict[str, Any]:
+    """numpy's global generator state as plain values (a weights_only load refuses numpy arrays)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"bit_generator": str(name), "keys": [int(k) for k in keys], "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def set_numpy_rng_state(state: Any) -> None:
+    """Undo `numpy_rng_state` (a tuple as `np.random.get_state` gives it is taken too)."""
+    if isinstance(state, dict):
+        state = (state["bit_generator"], np.asarray(state["keys"], dtype=np.uint32), int(state["pos"]),
+                 int(state["has_gauss"]), float(state["cached_gaussian"]))
+    np.random.set_state(state)
+
+
 def rng_state() -> dict[str, Any]:
-    """torch's (CPU and every CUDA device), numpy's global and Python's `random` generator states."""
+    """torch's (CPU and every CUDA device), numpy's global and Python's `random` generator states, as tensors and
+    plain values (loadable with weights_only=True)."""
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
+        "numpy": numpy_rng_state(),
         "python": random.getstate(),
     }
     if torch.cuda.is_available():
@@ -76,11 +98,33 @@ def restore_rng(state: dict[str, Any] | None) -> None:
     if "torch" in state:
         torch.set_rng_state(torch.as_tensor(state["torch"], dtype=torch.uint8).cpu())
     if "numpy" in state:
-        np.random.set_state(state["numpy"])
+        set_numpy_rng_state(state["numpy"])
     if "python" in state:
         random.setstate(state["python"])
     if "torch_cuda" in state and torch.cuda.is_available() and len(state["torch_cuda"]) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(state["torch_cuda"])
+
+
+# ------------------------------------------------------------------------------------------------------ plain values
+def to_plain(obj: Any) -> Any:
+    """`obj` with every numpy array made a tensor (same dtype) and every numpy scalar a Python number, through dicts,
+    lists and tuples: what torch.load(weights_only=True) reads back."""
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj)).clone()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return type(obj)((k, to_plain(v)) for k, v in obj.items())
+    if isinstance(obj, list):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, tuple) and not hasattr(obj, "_fields"):
+        return tuple(to_plain(v) for v in obj)
+    return obj
+
+
+def to_numpy(d: dict) -> dict:
+    """A state dict whose tensors (on any device) are numpy arrays again, e.g. a `Normalizer`'s."""
+    return {k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in d.items()}
 
 
 # ------------------------------------------------------------------------------------------------------ the store
@@ -110,7 +154,7 @@ class CheckpointStore:
         `keep` numbered ones. Returns latest.pt's path."""
         # Serialise once, write twice: the two files never share an inode, so damage to one leaves the other.
         buf = io.BytesIO()
-        torch.save(state, buf)
+        torch.save(to_plain(state), buf)  # numpy values as tensors: readable with weights_only=True
         data = buf.getvalue()
         if numbered:
             atomic_write_bytes(self.dir / numbered_name(env_steps), data)
@@ -149,12 +193,30 @@ class CheckpointStore:
         raise CheckpointError(f"resume: no readable checkpoint in {self.dir} ({'; '.join(tried)})")
 
 
-def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict:
-    """A checkpoint dict, or CheckpointError (truncated file, not a torch file, not a learner checkpoint)."""
+class UnsafeCheckpointError(CheckpointError):
+    """A file that holds more than tensors and plain values: torch.load(weights_only=True) refuses it."""
+
+
+def load_plain(path: str | Path, map_location: Any = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)``: tensors, containers, strings and numbers only, so reading a file from
+    elsewhere cannot run code. UnsafeCheckpointError naming the file when it holds anything else (a pickled object;
+    a checkpoint written before RNG states were stored as plain values); CheckpointError when it cannot be read."""
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UnsafeCheckpointError(
+            f"{path}: refused, it does not load with torch.load(weights_only=True) ({first}); a checkpoint holds "
+            "tensors and plain values only (one written by an older coop-rl, with numpy RNG states, is refused too)"
+        ) from None
     except Exception as e:  # noqa: BLE001 - torch raises many types on a damaged file (EOFError, RuntimeError, ...)
-        raise CheckpointError(f"{type(e).__name__}: {e}") from None
+        raise CheckpointError(f"{path}: {type(e).__name__}: {e}") from None
+
+
+def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict:
+    """A checkpoint dict (read with weights_only=True: `load_plain`), or CheckpointError (truncated file, not a torch
+    file, not a learner checkpoint, or one holding more than plain values: UnsafeCheckpointError)."""
+    state = load_plain(path, map_location)
     if not isinstance(state, dict):
         raise CheckpointError(f"holds a {type(state).__name__}, not a checkpoint dict")
     missing = [k for k in REQUIRED_KEYS if k not in state]

@@ -54,7 +54,17 @@ from common.schedule import describe_change, phase_at, settings_at
 from common.threads import keep_freed_heap
 from common.validation import actor_ident
 from learner.batch_source import BatchSource
-from learner.checkpoints import Cadence, CheckpointStore, VersionLease, restore_rng, rng_state
+from learner.checkpoints import (
+    Cadence,
+    CheckpointError,
+    CheckpointStore,
+    VersionLease,
+    load_plain,
+    restore_rng,
+    rng_state,
+    to_numpy,
+    to_plain,
+)
 from learner.ddpg import DDPG
 from learner.metrics import MetricsWriter
 from learner.synergy import SynergyReward, annealed_weight, mix_rewards
@@ -646,7 +656,7 @@ class Learner:
             "env": self.env_cfg.env, "env_options": self.env_cfg.env_options(), "spec": self.spec.__dict__,
         }
         buf = io.BytesIO()
-        torch.save(state, buf)
+        torch.save(to_plain(state), buf)  # read back with weights_only=True
         atomic_write_bytes(self.best_policy_path, buf.getvalue())
         self._best_success = float(res.success_rate)
         return True
@@ -832,8 +842,8 @@ class Learner:
                   f"env_steps={state.get('env_steps', 0)}")
         for line in self.agent.load_state_dict(state["agent"]):
             self._say(f"[learner] resume: {line}")
-        self.o_norm.load_state_dict(state["o_norm"])
-        self.g_norm.load_state_dict(state["g_norm"])
+        self.o_norm.load_state_dict(to_numpy(state["o_norm"]))
+        self.g_norm.load_state_dict(to_numpy(state["g_norm"]))
         self.updates = int(state["updates"])
         self.policy_version = int(state["policy_version"])
         self.elapsed_offset = float(state.get("wall_time_s", 0.0))
@@ -882,15 +892,18 @@ BEST_POLICY_KIND = "best_policy"
 def read_best_success(path: Path) -> float:
     """The evaluation success recorded in a best-policy file; -1 when there is none (or it cannot be read)."""
     try:
-        return float(torch.load(path, map_location="cpu", weights_only=False)["eval_success"])
+        return float(load_plain(path)["eval_success"])
     except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError):
         return -1.0
 
 
 def weights_from_checkpoint(path: str | Path) -> tuple[Weights, dict]:
     """The actor and normaliser of a checkpoint as broadcast `Weights`, plus the checkpoint's metadata. A best-policy
-    file (`Learner.keep_best`) holds the `Weights` as they were evaluated."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    file (`Learner.keep_best`) holds the `Weights` as they were evaluated. Read with weights_only=True
+    (`learner.checkpoints.load_plain`): CheckpointError naming the file when it holds anything else."""
+    state = load_plain(path)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: holds a {type(state).__name__}, not a checkpoint dict")
     if state.get("kind") == BEST_POLICY_KIND:
         return Weights.decode(state["weights"]), state
     lc = state["learner_cfg"]
@@ -900,7 +913,7 @@ def weights_from_checkpoint(path: str | Path) -> tuple[Weights, dict]:
     actor = Actor(spec["obs_dim"], spec["goal_dim"], spec["act_dim"], lc["hidden"], lc["layers"], spec["max_action"])
     actor.load_state_dict(state["agent"]["actor"])
     on, gn = Normalizer(spec["obs_dim"], lc["norm_eps"], lc["clip_range"]), Normalizer(spec["goal_dim"], lc["norm_eps"], lc["clip_range"])
-    on.load_state_dict(state["o_norm"])
-    gn.load_state_dict(state["g_norm"])
+    on.load_state_dict(to_numpy(state["o_norm"]))
+    gn.load_state_dict(to_numpy(state["g_norm"]))
     w = Weights(state["policy_version"], actor.numpy_layers(), on.mean, on.std, gn.mean, gn.std, spec["max_action"], lc["clip_obs"], lc["clip_range"])
     return w, state

@@ -98,7 +98,7 @@ def test_stop_at_success_ends_the_run_at_the_first_evaluation_that_reaches_it(tm
     assert processes_mentioning(str(run_dir)) == []
     # the policy of the best evaluation was kept, and `coop eval` takes it like a checkpoint
     best = max(r["eval_success"] for r in rows if r["eval_success"] is not None)
-    kept = torch.load(run_dir / "checkpoints" / "best_policy.pt", weights_only=False)
+    kept = torch.load(run_dir / "checkpoints" / "best_policy.pt", weights_only=True)
     assert kept["eval_success"] == best and kept["env"] == "FetchReach-v4"
     out = coop("eval", "--checkpoint", str(run_dir / "checkpoints" / "best_policy.pt"), "--episodes", "5", timeout=120)
     result = json.loads(out.stdout.strip().splitlines()[-1])
@@ -135,7 +135,7 @@ def test_the_normaliser_following_new_episodes_learns_and_counts_each_transition
     last = _check_run_dir(run_dir, n_actors=2)
     evals = [r["eval_success"] for r in read_metrics(run_dir / "metrics.csv") if r["eval_success"] is not None]
     assert max(evals) >= 0.9, f"no evaluation reached 0.9: {evals}"
-    state = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    state = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)
     count = state["o_norm"]["count"]
     # the rows of the episodes inserted after the learner's last reply never came; all the others did, once
     assert 0.5 * last["env_steps"] <= count <= last["env_steps"] < last["updates"] * 256, (count, last)

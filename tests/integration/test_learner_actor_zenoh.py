@@ -6,13 +6,14 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 
 from actors.actor import ActorProcess, WeightsSlot
 from common.config import resolve
 from common.envs import env_spec, make_env, reward_fn
 from common.messages import key_control, key_weights
 from learner.batch_source import ZenohBatchSource
-from learner.learner import Learner
+from learner.learner import Learner, weights_from_checkpoint
 from learner.metrics import read_metrics
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
@@ -109,7 +110,13 @@ def test_learner_trains_from_zenoh_batches_and_broadcasts(zenoh_pair, fetch, tmp
                    what="the last weights broadcast")
         assert learner.policy_version > learner.updates // 5
         wait_until(lambda: server.stop_event.is_set(), what="the learner's stop message")
-        assert (tmp_path / "checkpoints" / "latest.pt").exists()
+        latest = tmp_path / "checkpoints" / "latest.pt"
+        # what the learner wrote loads with weights_only=True (no code runs on load), RNG states included
+        state = torch.load(latest, map_location="cpu", weights_only=True)
+        assert state["policy_version"] >= 1 and isinstance(state["rng"]["numpy"]["keys"], list)
+        assert isinstance(state["o_norm"]["sum"], torch.Tensor)
+        weights, _ = weights_from_checkpoint(latest)  # what `coop eval --checkpoint` reads
+        assert weights.policy_version == state["policy_version"]
     finally:
         stop.set()
         at.join(timeout=30)

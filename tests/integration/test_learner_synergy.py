@@ -73,7 +73,7 @@ def test_learner_with_synergy_trains_logs_and_resumes(tmp_path, source):
         assert all(row[c] is not None for c in SYNERGY_COLUMNS), row
         assert row["synergy_reward_mean"] > 0 and row["synergy_reward_std"] >= 0 and row["f_joint_loss"] >= 0
         assert any(p.name.startswith("events") for p in (run_dir / "tb").iterdir())
-        ck = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+        ck = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)
         assert ck["synergy"]["reward"] == "joint" and "f_joint" in ck["synergy"] and "opt" in ck["synergy"]
 
         resumed = Learner(_cfgs(est, synergy_gradient=True, resume=True), SPEC, source, session, "syn", run_dir,
@@ -102,7 +102,7 @@ def test_learner_without_synergy_leaves_the_columns_empty_and_the_clip_unchanged
             learner.close()
     row = read_metrics(tmp_path / "metrics.csv")[-1]
     assert all(row[c] is None for c in SYNERGY_COLUMNS)
-    assert torch.load(tmp_path / "checkpoints" / "latest.pt", weights_only=False)["synergy"] is None
+    assert torch.load(tmp_path / "checkpoints" / "latest.pt", weights_only=True)["synergy"] is None
 
 
 def test_learner_refuses_an_estimator_file_of_another_size(tmp_path, source):

@@ -13,12 +13,14 @@ from learner.checkpoints import (
     Cadence,
     CheckpointError,
     CheckpointStore,
+    UnsafeCheckpointError,
     VersionLease,
+    load_plain,
     numbered_name,
     restore_rng,
     rng_state,
 )
-from learner.learner import carry_env_steps
+from learner.learner import carry_env_steps, weights_from_checkpoint
 
 
 def _state(updates: int) -> dict:
@@ -92,6 +94,40 @@ def test_rng_states_round_trip():
     restore_rng(state)
     b = (torch.rand(3), np.random.rand(3), random.random())
     assert torch.equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+
+
+def test_rng_states_and_numpy_values_load_with_weights_only(tmp_path):
+    store = CheckpointStore(tmp_path)
+    state = {**_state(100), "rng": rng_state(), "o_norm": {"sum": np.arange(3.0), "count": np.int64(4)}}
+    a = (torch.rand(3), np.random.rand(3), random.random())
+    store.save(state, env_steps=1000)
+    back = torch.load(tmp_path / "latest.pt", weights_only=True)  # no numpy object anywhere in the file
+    assert isinstance(back["rng"]["numpy"]["keys"], list) and back["o_norm"]["count"] == 4
+    assert back["o_norm"]["sum"].dtype == torch.float64
+    restore_rng(back["rng"])
+    b = (torch.rand(3), np.random.rand(3), random.random())
+    assert torch.equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+
+
+class _Payload:  # anything beyond tensors and plain values: a pickled object could run code when loaded
+    def __reduce__(self):
+        return (print, ("this ran at load time",))
+
+
+@pytest.mark.parametrize("hostile", [_Payload(), np.zeros(3)])
+def test_a_file_that_needs_more_than_weights_only_is_refused_naming_it(tmp_path, hostile, capsys):
+    store = CheckpointStore(tmp_path)
+    store.save(_state(100), env_steps=1000)
+    latest = tmp_path / "latest.pt"
+    torch.save({**_state(200), "extra": hostile}, latest)
+    with pytest.raises(UnsafeCheckpointError, match=r"latest\.pt.*weights_only=True"):
+        load_plain(latest)
+    with pytest.raises(CheckpointError, match=r"latest\.pt.*refused"):
+        weights_from_checkpoint(latest)  # `coop eval --checkpoint`
+    lines: list[str] = []
+    state, path = store.load_newest(log=lines.append)  # resume: the refused file is skipped, saying why
+    assert path.name == numbered_name(1000) and any("weights_only" in ln for ln in lines)
+    assert "this ran at load time" not in capsys.readouterr().out
 
 
 def test_version_lease_keeps_a_successor_above_every_published_version(tmp_path):
