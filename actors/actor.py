@@ -237,7 +237,9 @@ class ActorProcess:
         # (bounded with `held` by max_held_episodes) until the replay server's Ack covers it.
         self.sender = new_sender_nonce()
         self.seq = 0
-        self.unacked = UnackedEpisodes()
+        # seqs kept span fewer than max_held_episodes numbers: the replay server refuses a jump past what an actor
+        # can have in flight (replay_server.dedup.max_seq_ahead)
+        self.unacked = UnackedEpisodes(max_span=max(1, self.cfg.max_held_episodes))
         self.episodes_resent = 0
         self.messages_resent = 0
         self.acks_other = 0  # acks for another sender (a predecessor with this actor id)
@@ -358,7 +360,7 @@ class ActorProcess:
         if ack.sender != self.sender:
             self.acks_other += 1  # for a predecessor with this id: not ours to forget
             return
-        self.unacked.ack(ack.seq)
+        self.unacked.ack(ack.seq, ack.got)
 
     def _on_replay_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -521,10 +523,12 @@ class ActorProcess:
         if resend or losses != self._losses_seen or self.unacked.due(now, self.cfg.ack_timeout_s):
             self._losses_seen = losses
             self._resend_unacked(now)
+        else:
+            self._resend_unacked(now, gaps_only=True)  # what an ack showed missing (a loss liveliness missed)
         self._send_held()
 
-    def _resend_unacked(self, now: float) -> None:
-        for u in self.unacked.for_resend(now):
+    def _resend_unacked(self, now: float, gaps_only: bool = False) -> None:
+        for u in self.unacked.take_gaps(now) if gaps_only else self.unacked.for_resend(now):
             if not self.replay_reachable() or self.stop.is_set():
                 break
             self._pub.put(u.payload)
@@ -541,9 +545,13 @@ class ActorProcess:
     def _send(self, eps: Episodes) -> None:
         """Number the message, keep it until acknowledged, put it."""
         self.seq += 1
-        eps = dataclasses.replace(eps, sender=self.sender, seq=self.seq)
+        keep = self.held.capacity > 0  # max_held_episodes 0: keep nothing, resend nothing
+        if keep:
+            self.unacked.make_room(self.seq)
+        resend_from = self.unacked.resend_from(self.seq) if keep else self.seq  # the older ones are given up
+        eps = dataclasses.replace(eps, sender=self.sender, seq=self.seq, resend_from=resend_from)
         payload = eps.encode()
-        if self.held.capacity > 0:  # max_held_episodes 0: keep nothing, resend nothing
+        if keep:
             self.unacked.add(self.seq, eps.n, payload, time.monotonic())  # before the put: its ack cannot come first
             self._trim()
         self._pub.put(payload)

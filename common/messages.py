@@ -245,6 +245,8 @@ class Episodes:
     sender, seq: acknowledged delivery (docs/design.md, "Delivery of episodes"): the actor process's nonce
     (`new_sender_nonce`) and the message's number among that sender's puts (1, 2, 3, ...). seq 0 (and a message
     without the fields, from an older sender) is "not acknowledged": inserted as it comes, never deduplicated.
+    resend_from: the oldest seq the sender may still resend (its oldest unacknowledged message, or this one): the
+    seqs below it that never arrived were given up, and the replay server stops waiting for them (0: not said).
     """
 
     actor_id: int
@@ -257,6 +259,7 @@ class Episodes:
     ep_return: np.ndarray
     sender: int = 0
     seq: int = 0
+    resend_from: int = 0
 
     @property
     def n(self) -> int:
@@ -274,6 +277,7 @@ class Episodes:
                 "policy_version": int(self.policy_version),
                 "sender": int(self.sender),
                 "seq": int(self.seq),
+                **({"resend_from": int(self.resend_from)} if self.resend_from else {}),
                 **{
                     k: pack_array(np.asarray(getattr(self, k), dtype=np.float32))
                     for k in ("obs", "achieved_goal", "desired_goal", "actions", "success", "ep_return")
@@ -292,6 +296,9 @@ class Episodes:
         seq = _int_in(o, "seq", 0, MAX_SEQ) if "seq" in o else 0
         if seq and not sender:
             raise _fail("sender", "range", f"0 with seq {seq}: a numbered message needs its sender's nonce")
+        resend_from = _int_in(o, "resend_from", 0, MAX_SEQ) if "resend_from" in o else 0
+        if resend_from > seq:
+            raise _fail("resend_from", "range", f"{resend_from} past the message's own seq {seq}")
         arr = {
             k: unpack_array(o.get(k), k, dtype="<f4", ndim=nd)
             for k, nd in (
@@ -318,27 +325,34 @@ class Episodes:
                 raise _fail(k, "shape", f"shape {arr[k].shape} does not match {n} episodes of {t} steps")
         if arr["achieved_goal"].shape[2] != arr["desired_goal"].shape[2]:
             raise _fail("desired_goal", "shape", "achieved_goal and desired_goal: goal dims differ")
-        return cls(actor_id=actor_id, policy_version=version, **arr, sender=sender, seq=seq)
+        return cls(actor_id=actor_id, policy_version=version, **arr, sender=sender, seq=seq, resend_from=resend_from)
 
 
 @dataclass
 class Ack:
     """The replay server's acknowledgement to actor `actor_id`: of sender `sender`'s messages, every one numbered up
-    to `seq` (the highest it inserted, rejected or found a duplicate) has been received; the actor forgets them."""
+    to `seq` (the highest *contiguous* seq it stored or found a duplicate; 0: not even the first) has been received,
+    and so has message `got` (the one this ack answers; 0: not said); the actor forgets them. A `got` past seq + 1
+    says the ones between are missing: the actor resends them. A rejected message is not acknowledged."""
 
     actor_id: int
     sender: int
     seq: int
+    got: int = 0
 
     def encode(self) -> bytes:
-        return _encode("ack", {"actor_id": int(self.actor_id), "sender": int(self.sender), "seq": int(self.seq)})
+        body = {"actor_id": int(self.actor_id), "sender": int(self.sender), "seq": int(self.seq)}
+        if self.got:
+            body["got"] = int(self.got)
+        return _encode("ack", body)
 
     @classmethod
     @_only_message_errors("ack")
     def decode(cls, payload: bytes) -> Ack:
         o = _decode(payload, "ack", 4096)
+        got = _int_in(o, "got", 0, MAX_SEQ) if "got" in o else 0
         return cls(_int_in(o, "actor_id", 0, MAX_ACTOR_ID), _int_in(o, "sender", 1, MAX_SENDER),
-                   _int_in(o, "seq", 1, MAX_SEQ))
+                   _int_in(o, "seq", 0, MAX_SEQ), got)
 
 
 # -------------------------------------------------------------------------------------------------------- batches

@@ -19,7 +19,7 @@ Roles and what each may do (everything else is denied):
 | ------- | -------------------------------------- | ------------------------------------------------------- |
 | actor   | episodes, its stats, its liveliness    | weights, control, replay stats, acks; the newest weights (query weights/latest); replay, learner and actor liveliness |
 | learner | weights, control, its stats, liveliness; weights/latest replies (the only role that may answer it) | sample (the only role that may query it), actors' liveliness |
-| replay  | its stats, its liveliness, acks (the only role that may put them); sample replies | episodes, control, learner stats, weights (version) |
+| replay  | its stats, its liveliness, acks (the only role that may put them); sample replies | episodes, control, learner stats, weights (version); actors' liveliness |
 | status  | nothing                                | every stats and liveliness key of the run               |
 """
 
@@ -67,10 +67,10 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("ingress", ["reply"], ["sample"]),
         ("ingress", ["put"], ["stats/replay/0", "ack/*"]),
         ("ingress", ["liveliness_token"], ["alive/replay/0"]),
-        ("ingress", _LIVE, ["alive/replay/0"]),
+        ("ingress", _LIVE, ["alive/replay/0", "alive/actor/*"]),
         ("egress", ["put"], ["episodes", "control", "stats/learner/0", "weights"]),
         ("egress", ["query"], ["sample"]),
-        ("egress", ["liveliness_token", "reply"], ["alive/replay/0"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/actor/*"]),
         ("egress", ["declare_subscriber"], ["stats/replay/0", "stats/**", "ack/*"]),
     ],
     "status": [

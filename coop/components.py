@@ -29,7 +29,9 @@ def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
     from replay_server.snapshot import Snapshotter, snapshot_enabled
 
     rc = cfgs["replay"]
-    service = ReplayService(spec, rc, rfn, seed=cfgs["run"].seed)
+    actor = cfgs.get("actor")  # the run's actors' bound on what they hold (standalone `coop replay`: the default)
+    service = ReplayService(spec, rc, rfn, seed=cfgs["run"].seed,
+                            max_held_episodes=None if actor is None else actor.max_held_episodes)
     if not snapshot_enabled(rc.snapshot, cfgs["run"].total_env_steps, rc.snapshot_min_env_steps):
         return service, None
     snap = Snapshotter(service, replay_snapshot_path(run_dir), rc.snapshot_every_s, log=_say)

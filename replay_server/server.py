@@ -1,6 +1,6 @@
 """The replay server's Zenoh front end: episodes in (subscriber), batches out (queryable), flow and stats out.
 
-Call loop: actors put `Episodes` on `key_episodes` (each numbered one is acknowledged with an `Ack` on
+Call loop: actors put `Episodes` on `key_episodes` (each numbered one stored is acknowledged with an `Ack` on
 `key_ack(run, actor_id)`, docs/design.md "Delivery of episodes"); the learner sends `BatchRequest` queries to `key_sample` and gets
 `Batches` replies (or a 'wait' error when the rate limiter holds sampling back); every `stats_every_s`, and at once
 whenever insert permission flips, the server puts its `Stats` (with `insert_allowed`) on `key_stats(run, 'replay')`.
@@ -25,6 +25,7 @@ from common.messages import (
     Weights,
     key_ack,
     key_alive,
+    key_alive_all,
     key_control,
     key_episodes,
     key_sample,
@@ -33,7 +34,7 @@ from common.messages import (
 )
 from common.rejections import guarded
 from common.transport import via_shared_memory
-from common.validation import check_incarnation, reported_version
+from common.validation import actor_ident, check_incarnation, reported_version
 from replay_server.service import ReplayService
 
 SAMPLE_WAIT_S = 0.5  # longest a query waits for the rate limiter before a 'wait' reply; learner get timeouts exceed it
@@ -68,6 +69,10 @@ class ReplayServer:
         )
         # ... and each weights broadcast tells it at once (only the header is read: the layers are the actors').
         self._weights = session.declare_subscriber(key_weights(run_id), guarded(self._on_weights, self.rejections, "weights"))
+        # An actor's token gone (it exited or its link died): its id may speak with a new sender (its successor).
+        self._actors = session.liveliness().declare_subscriber(
+            key_alive_all(run_id, "actor"), guarded(self._on_actor_alive, self.rejections, "liveliness")
+        )
         self._token = session.liveliness().declare_token(key_alive(run_id, "replay"))
         self._worker = threading.Thread(target=self._serve_queries, name="replay-sample", daemon=True)
         self._worker.start()
@@ -77,6 +82,10 @@ class ReplayServer:
         if via_shared_memory(sample.payload):
             self.episodes_via_shm += 1
         self.service.insert_payload(sample.payload.to_bytes())
+
+    def _on_actor_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.service.release_actor(actor_ident(str(sample.key_expr)))
 
     def _put_ack(self, ack: Ack) -> None:
         """One ack per numbered message received, from the subscriber's thread: an actor puts one message per round
@@ -166,8 +175,8 @@ class ReplayServer:
         self.service.on_ack = None
         self.service.close()
         self._worker.join(timeout=2.0)
-        for entity in (self._sub, self._queryable, self._control, self._learner, self._weights, self._token,
-                       self._stats_pub):
+        for entity in (self._sub, self._queryable, self._control, self._learner, self._weights, self._actors,
+                       self._token, self._stats_pub):
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001 - already gone when the session closed first

@@ -20,11 +20,14 @@ from common.policy_lag import LagSummary, episode_lag
 from common.rejections import Rejections
 from common.validation import check_episodes
 from replay_server.buffer import EpisodeBuffer
-from replay_server.dedup import Arrival, SenderTable
+from replay_server.dedup import Arrival, SenderTable, max_seq_ahead
 from replay_server.her import RewardFn, her_normalizer_rows
 from replay_server.rate_limiter import RateLimiter
 
 SNAPSHOT_CHUNK_EPISODES = 256  # episodes copied per hold of the insert lock during a snapshot
+# An actor id belongs to the sender last heard on it until that actor's liveliness token goes away
+# (`ReplayService.release_actor`) or it has been silent this long: a restarted actor (a new sender) takes it over.
+OWNER_IDLE_S = 60.0
 
 
 class ReplayService:
@@ -36,7 +39,10 @@ class ReplayService:
         seed: int = 0,
         on_flow_change: Callable[[bool], None] | None = None,
         on_ack: Callable[[Ack], None] | None = None,
+        max_held_episodes: int | None = None,
     ) -> None:
+        """`max_held_episodes`: the run's actors' (`ActorConfig.max_held_episodes`; None: its default), the bound on
+        how far one sender's seqs may jump (`replay_server.dedup.max_seq_ahead`)."""
         self.spec = spec
         self.cfg = cfg
         self.reward_fn = reward_fn
@@ -67,7 +73,16 @@ class ReplayService:
         # Acknowledged delivery (docs/design.md, "Delivery of episodes"): numbered messages are deduplicated per
         # sender, and each one received (inserted, rejected or a duplicate) is acknowledged through `on_ack`.
         self.on_ack = on_ack
-        self.senders = SenderTable()  # under _insert_lock, so a snapshot's table matches its episodes
+        if max_held_episodes is None:
+            from common.config import ActorConfig
+
+            max_held_episodes = ActorConfig().max_held_episodes
+        # under _insert_lock, so a snapshot's table matches its episodes
+        self.senders = SenderTable(max_ahead=max_seq_ahead(max_held_episodes))
+        # actor_id -> [sender, time.monotonic() it was last stored from]: who speaks for each id (under _insert_lock)
+        self._owners: dict[int, list] = {}
+        self.owner_idle_s = OWNER_IDLE_S
+        self.seqs_given_up = 0  # seqs skipped over: given up by their actors, never received
         self.duplicate_messages = 0
         self.episodes_duplicate = 0
         self.episode_gaps = 0
@@ -176,24 +191,42 @@ class ReplayService:
 
     def insert_payload(self, payload: bytes) -> bool:
         """Decode, validate against the run and insert one wire message; True when inserted. A bad message is
-        rejected, counted by reason and leaves the buffer untouched; nothing raises. A numbered message (seq > 0) is
-        deduplicated per sender (`replay_server.dedup`): a duplicate is counted, not inserted. Every numbered message
-        that decodes is acknowledged (`on_ack`), a rejected one too, so that its actor does not resend it forever."""
+        rejected, counted by reason and leaves the buffer and the dedup table untouched; nothing raises.
+
+        A numbered message (seq > 0) is deduplicated per sender (`replay_server.dedup`): a duplicate is counted, not
+        inserted, and acknowledged again; a seq further past its sender's contiguous one than any actor can have in
+        flight is rejected (``episodes.seq.ahead``); a sender other than the one an actor id belongs to (`_owner_check`)
+        is rejected (``episodes.sender.taken``). Only a message that was validated and stored moves the table and is
+        acknowledged (`on_ack`: the contiguous seq and this one), so a forged or broken message never makes an actor
+        forget what it holds, and one its actor sent in vain is resent."""
         ack = None
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
             with self._insert_lock:
+                arrival = None
                 if eps.seq:
-                    arrival = self.senders.arrive(eps.actor_id, eps.sender, eps.seq)
-                    ack = Ack(eps.actor_id, eps.sender, self.senders.highest(eps.actor_id, eps.sender))
+                    arrival = self.senders.classify(eps.actor_id, eps.sender, eps.seq)
                     if arrival is Arrival.DUPLICATE:
                         self.duplicate_messages += 1
                         self.episodes_duplicate += eps.n
+                        ack = self._ack_locked(eps)
                         return False
-                    if arrival is Arrival.GAP:
-                        self.episode_gaps += 1
+                    if arrival is Arrival.AHEAD:
+                        c = self.senders.contiguous(eps.actor_id, eps.sender)
+                        raise MessageError(
+                            f"seq: {eps.seq} of actor {eps.actor_id} (sender {eps.sender}) is {eps.seq - c} past its "
+                            f"contiguous seq {c}; an actor has at most {self.senders.max_ahead} in flight",
+                            reason="seq.ahead",
+                        )
+                    self._owner_check(eps)
                 self.check(eps)
                 self._insert_locked(eps)
+                if eps.seq:
+                    self.seqs_given_up += self.senders.accept(eps.actor_id, eps.sender, eps.seq, eps.resend_from)
+                    self._owners[eps.actor_id] = [eps.sender, time.monotonic()]
+                    if arrival is Arrival.GAP:
+                        self.episode_gaps += 1
+                    ack = self._ack_locked(eps)
             return True
         except MessageError as e:
             self.rejections.error("episodes", e)
@@ -208,6 +241,29 @@ class ReplayService:
                 except Exception as e:  # noqa: BLE001 - a failed ack is resent by the actor's timeout
                     self.rejections.reject("ack", "internal", f"{type(e).__name__}: {e}")
         return False
+
+    def _ack_locked(self, eps: Episodes) -> Ack:
+        return Ack(eps.actor_id, eps.sender, self.senders.contiguous(eps.actor_id, eps.sender), eps.seq)
+
+    def _owner_check(self, eps: Episodes) -> None:
+        """An actor id speaks with one sender at a time: the one last stored from, until its liveliness token goes
+        (`release_actor`) or it falls silent for `owner_idle_s`; then a new sender (a restarted actor) takes it."""
+        owner = self._owners.get(eps.actor_id)
+        if owner is None or owner[0] == eps.sender:
+            return
+        silent = time.monotonic() - owner[1]
+        if silent < self.owner_idle_s:
+            raise MessageError(
+                f"sender: actor {eps.actor_id} speaks as sender {owner[0]} (stored from {silent:.1f} s ago), not "
+                f"{eps.sender}; a new sender takes the id once that actor's liveliness token is gone or it has been "
+                f"silent {self.owner_idle_s:g} s",
+                reason="sender.taken",
+            )
+
+    def release_actor(self, actor_id: int) -> None:
+        """Actor `actor_id`'s liveliness token went away: the next sender heard on that id (its successor) owns it."""
+        with self._insert_lock:
+            self._owners.pop(actor_id, None)
 
     @property
     def rejected(self) -> int:
@@ -396,6 +452,7 @@ class ReplayService:
             "duplicate_messages": self.duplicate_messages,
             "episodes_duplicate": self.episodes_duplicate,
             "episode_gaps": self.episode_gaps,
+            "seqs_given_up": self.seqs_given_up,
             "senders": len(self.senders),
             "norm_rows_sent": self.norm_rows_sent,
             "norm_rows_dropped": self.norm_rows_dropped,

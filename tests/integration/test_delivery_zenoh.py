@@ -5,6 +5,7 @@ put reaches replay exactly once: resends are deduplicated by (sender, seq)."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import threading
 
@@ -14,7 +15,7 @@ from common.messages import Episodes, key_episodes
 from common.transport import free_tcp_port, open_session
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
-from tests.conftest import wait_until
+from tests.conftest import make_episodes, wait_until
 
 RUN = "ack"
 ENV = "FetchReach-v4"
@@ -102,3 +103,87 @@ def test_every_seq_is_inserted_exactly_once_across_lost_acks_and_a_replay_restar
         assert svc.episode_gaps == 0 and svc.rejected == 0 and actor.unacked.dropped == 0 and actor.held.dropped == 0
         dup = sum(1 for s, _ in put if s <= last) - last
         assert svc.duplicate_messages == dup >= 2  # every resend that arrived was recognised
+
+
+def _cfgs(ack_timeout_s: float):
+    return resolve(["run", "env", "zenoh", "actor", "replay"], None, {
+        "run": {"start_timeout_s": 120.0},
+        "env": {"env": ENV},
+        "replay": {"min_size_to_sample": 10**9, "samples_per_insert": 0.0},
+        "actor": {"actor_id": 0, "envs_per_actor": 2, "max_held_episodes": 200, "stats_every_s": 0.2,
+                  "ack_timeout_s": ack_timeout_s},
+    })
+
+
+@contextlib.contextmanager
+def _run_actor(cfgs, svc: ReplayService):
+    """A router, a replay front end over `svc` and a real actor, each on its own session; yields (actor, router)."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    stop = threading.Event()
+    with contextlib.ExitStack() as stack:
+        router = stack.enter_context(open_session(ZenohConfig(mode="router", listen=[ep])))
+        front = FrontEnd(ep, svc)
+        stack.callback(front.close)
+        actor = ActorProcess(cfgs, stack.enter_context(open_session(ZenohConfig(mode="client", connect=[ep]))),
+                             RUN, stop)
+        stack.callback(actor.close)
+        thread = threading.Thread(target=actor.run, daemon=True)
+        stack.callback(lambda: thread.join(timeout=60))
+        stack.callback(stop.set)
+        thread.start()
+        yield actor, router, ep
+
+
+def test_a_forged_message_with_a_victims_id_and_sender_does_not_silence_it(fetch):
+    """An insider (another session on the run) puts tiny invalid messages with the victim's actor id, sender and
+    seq 2^62 (and the victim's next seq), and a message with the victim's id from another sender: each is rejected
+    and counted, nothing is acknowledged for them, and the victim's next episodes are all stored."""
+    spec, rfn = fetch
+    svc = ReplayService(spec, _cfgs(60.0)["replay"], rfn)
+    svc.rejections._log = lambda line: None
+    with _run_actor(_cfgs(60.0), svc) as (victim, _, ep), \
+            open_session(ZenohConfig(mode="client", connect=[ep])) as attacker:
+        wait_until(lambda: victim.unacked.acked_upto >= 2, timeout=120, what="the victim's first acks")
+        c = svc.senders.contiguous(0, victim.sender)
+        tiny = make_episodes(1, 2, actor_id=0)  # another env's shape: fails validation
+        pub = attacker.declare_publisher(key_episodes(RUN))
+        for seq in (2**62, c + 1, c + 2):
+            pub.put(dataclasses.replace(tiny, sender=victim.sender, seq=seq).encode())
+        wrong = Episodes.decode(dataclasses.replace(tiny, sender=victim.sender + 1, seq=1).encode())
+        pub.put(wrong.encode())
+        wait_until(lambda: svc.rejected >= 4, timeout=30, what="the forged messages rejected")
+        counts = svc.rejections.counts()
+        assert counts["episodes.seq.ahead"] == 1 and svc.duplicate_messages == 0
+        assert sum(n for k, n in counts.items() if k.startswith("episodes.")) == 4
+        seq_then, stored_then = victim.seq, svc.buffer.episodes_inserted
+        wait_until(lambda: victim.unacked.acked_upto >= seq_then + 5, timeout=120,
+                   what="the victim's later messages acknowledged")
+        assert svc.buffer.episodes_inserted >= stored_then + 2 * 5  # stored, not dropped as duplicates
+        assert svc.duplicate_messages == 0 and victim.unacked.dropped == 0 and victim.messages_resent == 0
+        pub.undeclare()
+
+
+def test_a_message_lost_in_the_middle_is_resent_at_once_not_forgotten(fetch):
+    """One put lost on the way (a link that dropped it) while later ones arrive: the acks keep the contiguous seq
+    below it, the actor sees the gap and resends it long before its ack timeout, and every seq is stored once."""
+    spec, rfn = fetch
+    cfgs = _cfgs(600.0)  # a resend can only come from the gap the acks show
+    svc = ReplayService(spec, cfgs["replay"], rfn)
+    lost: list[int] = []
+    insert = svc.insert_payload
+
+    def lossy(payload: bytes) -> bool:
+        e = Episodes.decode(payload)
+        if e.seq == 3 and not lost:
+            lost.append(e.seq)  # this one never reaches the replay server
+            return False
+        return insert(payload)
+
+    svc.insert_payload = lossy
+    with _run_actor(cfgs, svc) as (actor, _, _):
+        wait_until(lambda: svc.senders.contiguous(0, actor.sender) >= 6, timeout=120,
+                   what="the lost seq resent and the contiguous seq past it")
+        assert lost == [3] and actor.messages_resent >= 1
+        wait_until(lambda: svc.buffer.episodes_inserted == 2 * svc.senders.contiguous(0, actor.sender), timeout=60,
+                   what="each seq stored once")
+        assert svc.rejected == 0 and actor.unacked.dropped == 0

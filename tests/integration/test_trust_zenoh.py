@@ -345,10 +345,20 @@ def test_acks_reach_their_actor_and_only_the_replay_server_may_put_them(tmp_path
             return bool(acks)
 
         wait_until(acked, interval=0.2, what="the replay server's ack at the actor")
-        assert acks[0] == Ack(1, 42, 1) and run.svc.buffer.episodes_inserted == 1  # resends were duplicates
+        assert acks[0] == Ack(1, 42, 1, 1) and run.svc.buffer.episodes_inserted == 1  # resends were duplicates
+        # another actor's credentials, the victim's id and sender, seq 2^62, a tiny invalid message: refused, no ack,
+        # and the victim's next message is stored, not taken for a duplicate
+        forged = dataclasses.replace(make_episodes(1, 2, actor_id=1), sender=42, seq=2**62)
+        other_pub = other_actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: other_pub.matching_status.matching, what="the other actor's publisher to match")
+        other_pub.put(forged.encode())
+        wait_until(lambda: run.svc.rejections.count("episodes.seq.ahead") == 1, what="the forged message refused")
+        pub.put(dataclasses.replace(make_episodes(1, tiny_spec.horizon, seed=2, actor_id=1), sender=42, seq=2).encode())
+        wait_until(lambda: acks[-1] == Ack(1, 42, 2, 2), what="the victim's next message acknowledged")
+        assert run.svc.buffer.episodes_inserted == 2 and run.svc.duplicate_messages == len(acks) - 2
         for _ in range(5):  # an actor may not forge acks for another one (it would make it forget its episodes)
             actor.put(key_ack(RUN, 2), Ack(2, 7, 10**6).encode())
         eps2 = dataclasses.replace(make_episodes(1, tiny_spec.horizon, actor_id=2), sender=7, seq=1)
         pub.put(eps2.encode())  # the replay server's ack on the same key does reach actor 2
         wait_until(lambda: other_heard, what="the replay server's ack at actor 2")
-        assert [Ack.decode(p) for p in other_heard] == [Ack(2, 7, 1)]
+        assert [Ack.decode(p) for p in other_heard] == [Ack(2, 7, 1, 1)]

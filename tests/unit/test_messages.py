@@ -286,9 +286,12 @@ def test_episodes_carry_their_sender_and_seq_and_older_messages_are_unnumbered()
 def test_ack_round_trip_and_validation():
     a = Ack(actor_id=3, sender=2**62 + 5, seq=9)
     assert Ack.decode(a.encode()) == a
+    gap = Ack(actor_id=3, sender=7, seq=0, got=2)  # contiguous 0: seq 1 missing, 2 arrived
+    assert Ack.decode(gap.encode()) == gap
     p = a.encode()
     for field, value, reason in (("actor_id", 2**20, "actor_id.range"), ("sender", 0, "sender.range"),
-                                 ("seq", 0, "seq.range"), ("seq", "9", "seq.type"), ("sender", None, "sender.missing")):
+                                 ("seq", -1, "seq.range"), ("seq", "9", "seq.type"), ("sender", None, "sender.missing"),
+                                 ("got", -2, "got.range")):
         with pytest.raises(MessageError, match=field) as info:
             Ack.decode(_tamper(p, **{field: value}))  # None: the field dropped
         assert info.value.reason == reason
