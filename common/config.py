@@ -77,6 +77,9 @@ class RunConfig:
         "runs included, and says so in its log. Empty: the settings never change.",
     )
     launch_time: float = _f(0.0, "Unix time the job was launched; wall_time_s counts from it (0: from learner start).")
+    code_version: str = _f(
+        "", "The code the run was launched with (set by coop train: the git commit, '+dirty' with local changes)."
+    )
     restart: bool = _f(
         True,
         "`coop train` restarts a component that dies: an actor afresh, the replay server from its snapshot, the "

@@ -154,6 +154,25 @@ def write_zenoh_files(run_dir: Path, run_id: str, hub: str, base_file: str, open
     return out
 
 
+def code_version() -> str:
+    """The commit of the checkout coop-rl runs from ('+dirty' if tracked files differ from it), or the package
+    version where it is not a git checkout (an installed wheel)."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"coop-rl {version('coop-rl')}"
+        except PackageNotFoundError:
+            return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def train(cfgs: dict, stop: threading.Event) -> int:
     run = cfgs["run"]
     run_id = run.run_id or new_run_id()
@@ -167,6 +186,7 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     user_zenoh = cfgs["zenoh"].zenoh_config
     cfgs["zenoh"].listen, cfgs["zenoh"].connect, cfgs["zenoh"].zenoh_config = [], [], ""
     run.launch_time = time.time()  # the learner's wall_time_s counts from here, so times include start-up
+    run.code_version = run.code_version or code_version()
     write_run_config(cfgs, run_dir, run_id)
     (run_dir / "logs").mkdir(exist_ok=True)
     zfiles = write_zenoh_files(run_dir, run_id, hub, user_zenoh, run.open_run)

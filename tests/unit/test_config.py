@@ -194,3 +194,17 @@ def test_every_deploy_recipe_resolves(recipe):
     toml = load_toml(Path(__file__).resolve().parents[2] / "deploy" / recipe)
     cfgs = resolve(["run", "env", "actor", "replay", "learner"], toml=toml)
     assert cfgs["env"].env
+
+
+def test_code_version_names_the_checkouts_commit():
+    """`coop train` records the code a run was launched with in its config.toml ([run] code_version): this
+    checkout's HEAD commit, '+dirty' while tracked files differ from it."""
+    import re
+    import subprocess
+
+    from coop.launcher import code_version
+
+    version = code_version()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                          cwd=Path(__file__).resolve().parents[2]).stdout.strip()
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", version) and version.startswith(head)
