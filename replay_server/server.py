@@ -84,8 +84,15 @@ class ReplayServer:
         self.service.insert_payload(sample.payload.to_bytes())
 
     def _on_actor_alive(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.service.release_actor(actor_ident(str(sample.key_expr)))
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            actor_ident(key)  # a token that is no actor's is counted as rejected when it comes (as the learner does)
+        else:
+            try:
+                ident = actor_ident(key)
+            except MessageError:
+                return  # no actor's id, counted when it came: it releases nothing
+            self.service.release_actor(ident)
 
     def _put_ack(self, ack: Ack) -> None:
         """One ack per numbered message received, from the subscriber's thread: an actor puts one message per round

@@ -122,6 +122,8 @@ EXPECT = {
         # non-msgpack message; the layers are the actors' to check
         "weights.policy_version.range": 1, "weights.policy_version.ahead": 1, "weights.incarnation.ahead": 1,
         "weights.msgpack": 1,
+        # it hears actors' liveliness (an id's token gone frees it for a new sender): the bogus token, once
+        "liveliness.ident.range": 1,
     },
     "actor/0": {
         "weights.policy_version.range": 1, "weights.obs_std.range": 1, "weights.layers.mismatch": 1,
