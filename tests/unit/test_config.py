@@ -208,3 +208,20 @@ def test_code_version_names_the_checkouts_commit():
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
                           cwd=Path(__file__).resolve().parents[2]).stdout.strip()
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", version) and version.startswith(head)
+
+
+def test_robosuite_step_flag_reaches_the_env_options_and_names_bad_values():
+    """`--robosuite-step` (EnvConfig.robosuite_step): 'fast' is the default and is not passed (make_env's default),
+    'native' is passed to robosuite envs; another value, or 'native' for a Fetch env, is an error naming the field."""
+    from common.config import ConfigError, EnvConfig
+
+    assert "robosuite_step" not in EnvConfig(env="robosuite:TwoArmLift").env_options()
+    native = EnvConfig(env="robosuite:TwoArmLift", robosuite_step="native")
+    native.validate()
+    assert native.env_options()["robosuite_step"] == "native"
+    c = resolve(["env"], _parse(["--env", "robosuite:Lift", "--robosuite-step", "native"], sections=("env",)))
+    assert c["env"].env_options() == {"robosuite_step": "native"}
+    for bad in (EnvConfig(env="robosuite:Lift", robosuite_step="quick"),
+                EnvConfig(env="FetchReach-v4", robosuite_step="native")):
+        with pytest.raises(ConfigError, match="robosuite_step"):
+            bad.validate()
