@@ -5,14 +5,16 @@ Three measurements, each on both paths (`robosuite_step` "fast" and "native") fr
 1. Parting: grasped starts (both hands closed on the handles, the pot in contact everywhere) and random actions; the
    first step at which the fast trajectory is 1 mm (any qpos entry) away from robosuite's, beside the same for
    robosuite against itself (a) with the start's joint positions moved by 1e-12 rad, once, and (b) with every
-   actuator command it writes multiplied by 1 + 1e-12 N(0, 1) at every substep: a difference of the size the two
-   control laws' rounding makes, all along the episode.
+   actuator command it writes multiplied by 1 + 1e-11 N(0, 1) at every substep, the earliest of 3 noise draws: a
+   difference of the size the two control laws' rounding makes (at most 1.7e-11 relative, measured along a parting
+   episode), all along the episode. An episode that parts on the fast path parts under that noise too: chaos.
 2. Random-policy statistics over `episodes` episodes (resets seed 0, 1, ...; uniform actions from per-episode
    generators, the same on both paths): the pot's highest rise, the handles' mean distance to their targets at the
    end, and how far the handles moved. The difference of the means with its 95% interval (Welch): it should hold 0.
 3. With COOP_BENCH_AGREEMENT_CHECKPOINT=PATH (a TwoArmLift checkpoint): the deterministic policy on 100 fresh
    episodes (seeds 1,000,000 on) on each path: success with Wilson intervals and a two-proportion z-test, and the
-   statistics of 2. under the policy.
+   statistics of 2. under the policy. COOP_BENCH_AGREEMENT_GRASP_START=P starts the policy's episodes grasped with
+   probability P (for a policy that lifts from grasped starts before it has learned to grasp).
 
 Last line: value = fast, baseline = native: the policy's success rate where a checkpoint is given, else the random
 policy's mean pot rise (m). `--quick`: 4 parting episodes, 30 random episodes, 20 policy episodes.
@@ -33,6 +35,7 @@ NAME = "robosuite_agreement"
 DESCRIPTION = "TwoArmLift behaviour on the fast step vs robosuite's own: chaos onset, random-policy stats, a policy"
 
 PART_TOL = 1e-3
+NOISE, DRAWS = 1e-11, 3  # the rounding-sized control: relative noise on robosuite's commands, draws per episode
 EVAL_SEED = 1_000_000
 
 
@@ -53,6 +56,12 @@ def two_proportions(k1: int, n1: int, k2: int, n2: int) -> float:
     return math.erfc(abs(z) / math.sqrt(2))
 
 
+def parting_step(traj: np.ndarray, ref: np.ndarray) -> int:
+    """The first step (1-based) at which any qpos entry of `traj` is PART_TOL away from `ref`; len + 1 if none."""
+    over = np.nonzero(np.max(np.abs(traj - ref), axis=1) > PART_TOL)[0]
+    return int(over[0]) + 1 if len(over) else len(ref) + 1
+
+
 def _parting(episodes: int) -> dict:
     import mujoco
 
@@ -63,13 +72,13 @@ def _parting(episodes: int) -> dict:
     fast = FastStep(env.robosuite_env)
     m, d, rs = env._m, env._d, env.robosuite_env
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    parted: dict[str, list[int]] = {"fast": [], "native_1e-12": [], "native_ctrl_1e-12": []}
+    parted: dict[str, list[int]] = {"fast": [], "native_1e-12": [], "native_ctrl_1e-11": []}
     original = rs._pre_action
     noise = np.random.default_rng(2)
 
     def rounding_noise(action, policy_step=False):  # robosuite's commands, moved by a rounding-sized relative error
         original(action, policy_step)
-        d.ctrl[:] *= 1.0 + 1e-12 * noise.standard_normal(d.ctrl.shape)
+        d.ctrl[:] *= 1.0 + NOISE * noise.standard_normal(d.ctrl.shape)
 
     rng = np.random.default_rng(1)
     for ep in range(episodes):
@@ -79,29 +88,30 @@ def _parting(episodes: int) -> dict:
         grips = [robot.gripper[arm].current_action.copy() for robot, arm in env._arms]
         actions = rng.uniform(-1.0, 1.0, (env.horizon, rs.action_dim))
         paths = {}
-        for kind in ("native", "fast", "native_1e-12", "native_ctrl_1e-12"):
+        for kind in ("native", "fast", "native_1e-12", *(f"native_ctrl_1e-11_{k}" for k in range(DRAWS))):
             mujoco.mj_setState(m, d, start, spec)
             for (robot, arm), g in zip(env._arms, grips, strict=True):
                 robot.gripper[arm].current_action = g.copy()
             if kind == "native_1e-12":
                 for arm in fast.arms:
                     d.qpos[arm.qpos] += 1e-12
-            rs._pre_action = rounding_noise if kind == "native_ctrl_1e-12" else original
+            rs._pre_action = rounding_noise if kind.startswith("native_ctrl") else original
             traj = []
             for a in actions:
                 (fast.step if kind == "fast" else rs.step)(a)
                 traj.append(d.qpos.copy())
             paths[kind] = np.array(traj)
         rs._pre_action = original
-        for kind in parted:
-            gap = np.max(np.abs(paths[kind] - paths["native"]), axis=1)
-            over = np.nonzero(gap > PART_TOL)[0]
-            parted[kind].append(int(over[0]) + 1 if len(over) else env.horizon + 1)
+        ref = paths["native"]
+        parted["fast"].append(parting_step(paths["fast"], ref))
+        parted["native_1e-12"].append(parting_step(paths["native_1e-12"], ref))
+        parted["native_ctrl_1e-11"].append(min(parting_step(paths[f"native_ctrl_1e-11_{k}"], ref) for k in range(DRAWS)))
     env.close()
     return parted
 
 
-def _behaviour(kind: str, episodes: int, checkpoint: str = "", seed0: int = 0) -> dict[str, list[float]]:
+def _behaviour(kind: str, episodes: int, checkpoint: str = "", seed0: int = 0, grasp_start: float = 0.0
+               ) -> dict[str, list[float]]:
     """Per episode (resets seed0, seed0 + 1, ...) on the `kind` path: success at the last step, the pot's highest
     rise, the handles' mean distance to their targets at the end and how far they moved. Uniform random actions from
     per-episode generators, or the deterministic policy of `checkpoint`."""
@@ -116,7 +126,7 @@ def _behaviour(kind: str, episodes: int, checkpoint: str = "", seed0: int = 0) -
 
         weights, state = weights_from_checkpoint(checkpoint)
         env_id, options, policy = state["env"], dict(state.get("env_options") or {}), NumpyPolicy(weights)
-    env = make_env(env_id, seed=0, **{**options, "robosuite_step": kind})
+    env = make_env(env_id, seed=0, **{**options, "robosuite_step": kind, "grasp_start_prob": grasp_start})
     layout = dict(env.observation_layout())
     stats: dict[str, list[float]] = {"success": [], "pot_rise_max": [], "handle_goal_dist_end": [], "handle_moved": []}
     for ep in range(seed0, seed0 + episodes):
@@ -186,7 +196,9 @@ def run(quick: bool = False) -> dict:
     checkpoint = os.environ.get("COOP_BENCH_AGREEMENT_CHECKPOINT", "")
     if checkpoint and "policy" in parts:
         episodes = 20 if quick else 100
-        stats = {kind: _behaviour(kind, episodes, checkpoint, EVAL_SEED) for kind in ("native", "fast")}
+        grasp = float(os.environ.get("COOP_BENCH_AGREEMENT_GRASP_START", "0"))
+        out["policy_grasp_start_prob"] = grasp
+        stats = {kind: _behaviour(kind, episodes, checkpoint, EVAL_SEED, grasp) for kind in ("native", "fast")}
         _compare(stats, "policy", out)
         k = {kind: int(sum(stats[kind]["success"])) for kind in stats}
         for kind in stats:
@@ -203,7 +215,7 @@ def run(quick: bool = False) -> dict:
         value, baseline, unit = out["random_pot_rise_max_fast"], out["random_pot_rise_max_native"], "m (pot rise)"
     else:
         value = out.get("parting_step_median_fast", float("nan"))
-        baseline = out.get("parting_step_median_native_ctrl_1e-12", float("nan"))
+        baseline = out.get("parting_step_median_native_ctrl_1e-11", float("nan"))
         unit = "steps until the trajectories part (fast vs native; native with rounding-sized noise vs native)"
     return {"value": value, "baseline": baseline, "unit": unit, **out}
 
