@@ -197,3 +197,26 @@ def test_the_linear_algebra_matches_numpys():
     assert cond == np.inf
     singular = np.outer(v[:3], v[:3])  # rank 1: the Cholesky factor fails, the SVD pseudo-inverse is used
     np.testing.assert_allclose(opspace_inverse(singular), np.linalg.pinv(singular), rtol=1e-10, atol=1e-12)
+
+
+def test_the_kinematic_refresh_leaves_the_same_trajectory_as_mj_forward():
+    """After a fast step the env refreshes kinematics only (`FastStep.refresh`); mj_forward's collisions and solver
+    change no state the next step reads, so both give the same trajectory bit for bit (grasped start: contacts)."""
+    env = make_env("robosuite:TwoArmLift", seed=0, grasp_start_prob=1.0)
+    fast, m, d = env._fast, env._m, env._d
+    env.reset(seed=4)
+    start = Snapshot(env)
+    actions = np.random.default_rng(4).uniform(-1.0, 1.0, (30, env.robosuite_env.action_dim))
+    paths = {}
+    for mode in ("forward", "refresh"):
+        start.restore()
+        states = []
+        for a in actions:
+            fast.step(a)
+            mujoco.mj_forward(m, d) if mode == "forward" else fast.refresh()
+            states.append(np.concatenate([d.qpos, d.qvel, d.site_xpos.ravel()]))
+        paths[mode] = np.array(states)
+    touching = robot_contacts(env, fast)
+    env.close()
+    assert touching > 0, "the grasped start should leave the hands on the handles"
+    np.testing.assert_array_equal(paths["refresh"], paths["forward"])
