@@ -4,7 +4,7 @@ A robosuite 1.5 `env.step(action)` at 20 Hz control and a 500 Hz simulation runs
 robot's composite controller runs its part controllers in Python (reference-frame updates, Jacobians, the mass
 matrix, OSC's operational-space matrices), which costs 6-8x the physics itself (docs/performance.md). `FastStep`
 replaces that loop: per substep it calls MuJoCo's own C functions (`mj_step1`, `mj_jacSite`, `mj_fullM`,
-`mj_step2`) and one numba-compiled function per arm, `osc_torques`, that computes robosuite's OSC law:
+`mj_step2`) and one numba-compiled pass over every arm, `control_arms`, that computes robosuite's OSC law:
 
     F   = kp * (goal_pos - p) - kd * v,       T = kp * e(goal_R, R) - kd * w        (e: robosuite's orientation_error)
     Lambda_x = pinv(J_x M^-1 J_x^T) for x in pos, ori, full;   N = I - M^-1 J^T Lambda_full J
@@ -21,9 +21,10 @@ orientation limits, lite physics) and robosuite's simple grip controller; anythi
 construction, so `--robosuite-step native` is the way for other set-ups.
 
 Agreement with robosuite's step (tests/integration/test_robosuite_fast.py): the actuator commands equal robosuite's
-within a relative 1e-9 from the same MjData state (they differ only in the rounding of sums done in another order,
-about 1e-13 relative; the pseudo-inverses are LAPACK's in both); trajectories without contact agree to ~1e-9 over 100
-steps; with contact, MuJoCo's solver amplifies those last bits until trajectories part (chaos, not a different law).
+within a relative 1e-9 from the same MjData state (measured worst 7e-12: sums in another order, and Cholesky inverses
+where robosuite takes LU and SVD ones, which agree to about the condition number times 1e-16); trajectories without
+contact agree to 1.2e-7 or better over 100 steps; with contact, MuJoCo's solver amplifies those last bits until
+trajectories part, as rounding-sized noise parts robosuite from itself (chaos, not a different law).
 """
 
 from __future__ import annotations
@@ -295,12 +296,13 @@ class FastStep:
         if abs(self.substeps * rs_env.model_timestep - rs_env.control_timestep) > 1e-12:
             raise ValueError("robosuite_step: 'fast' needs the control period to be a whole number of substeps")
         self.arms: list[_Arm] = []
+        offset = 0  # where each robot's part of robosuite's action vector starts
         for robot in rs_env.robots:
             self._check_robot(robot)
-            offset = sum(r.action_dim for r in rs_env.robots[: rs_env.robots.index(robot)])
             split = robot.composite_controller._action_split_indexes
             for arm in robot.arms:
                 self.arms.append(self._arm(robot, arm, split, offset))
+            offset += robot.action_dim
         joints = {len(arm.dofs) for arm in self.arms}
         if len(joints) != 1:
             raise ValueError(f"robosuite_step: 'fast' needs arms of one joint count, got {sorted(joints)}")
