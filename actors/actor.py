@@ -22,40 +22,33 @@ Call loop::
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Collection
 
 import numpy as np
 import zenoh
 
-from actors.held import HeldEpisodes
-from actors.unacked import UnackedEpisodes
+from actors.delivery import EpisodeDelivery
 from common.envs import EnvSpec, env_spec, make_env, set_grasp_start_prob
 from common.messages import (
     MAX_ACTOR_ID,
-    Ack,
     Control,
     Episodes,
     MessageError,
     Stats,
     Weights,
-    key_ack,
     key_alive,
     key_alive_all,
     key_control,
-    key_episodes,
     key_stats,
     key_weights,
     key_weights_latest,
-    new_sender_nonce,
 )
 from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
-from common.schedule import describe_change, keys_used, phase_at, settings_at
+from common.schedule import ScheduleFollower, keys_used
 from common.transport import via_shared_memory
 from common.validation import actor_ident, check_weights
 
@@ -199,10 +192,8 @@ class ActorProcess:
         self.actor_id, salt = self._take_id()
         self.ident = str(self.actor_id)
         opts = self.env_cfg.env_options()
-        self._phases = self.run_cfg.phases()  # --schedule (common.schedule): followed by the weights' env_steps
-        self._phase = 0
-        self._schedule_settings: dict[str, float] = {}
-        if self.cfg.grasp_start_prob > 0.0 or "grasp_start_prob" in keys_used(self._phases):
+        phases = self.run_cfg.phases()  # --schedule (common.schedule): followed by the weights' env_steps
+        if self.cfg.grasp_start_prob > 0.0 or "grasp_start_prob" in keys_used(phases):
             # training episodes only (checked against the env by config.resolve); a schedule that changes the share
             # needs the envs built with the option, even at 0
             opts["grasp_start_prob"] = self.cfg.grasp_start_prob
@@ -213,10 +204,10 @@ class ActorProcess:
         self.rng = np.random.default_rng(actor_seed_words(seed, self.actor_id, inc, salt))
         self._first_seed = first_reset_seed(seed, self.actor_id, inc, salt)
         self.exploration = self.cfg.exploration_for(self.actor_id)  # (noise_eps, random_eps)
-        self._schedule_base = {
+        self.schedule = ScheduleFollower(phases, "actor", {
             "noise_eps": self.exploration[0], "random_eps": self.exploration[1],
             "grasp_start_prob": self.cfg.grasp_start_prob,
-        }
+        })
         if self.cfg.exploration_pairs():
             self._say(f"exploration: noise_eps {self.exploration[0]}, random_eps {self.exploration[1]} (by actor id)")
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
@@ -227,46 +218,18 @@ class ActorProcess:
         self.policy: NumpyPolicy | None = None
         self._policy_weights: Weights | None = None  # the Weights `policy` was built from
         self._learner_alive = threading.Event()
-        self._flow_open = threading.Event()  # cleared while the replay server asks actors to hold back
-        self._flow_open.set()
-        self._replay_alive = threading.Event()
-        # Episodes collected while no replay server is alive wait here (actors/held.py) until one is back.
-        self.held = HeldEpisodes(self.cfg.max_held_episodes)
-        self.held_episodes_sent = 0  # episodes sent late, after being held
-        # Acknowledged delivery: this process's sender nonce and its puts' numbers; what is put stays in `unacked`
-        # (bounded with `held` by max_held_episodes) until the replay server's Ack covers it.
-        self.sender = new_sender_nonce()
-        self.seq = 0
-        # seqs kept span fewer than max_held_episodes numbers: the replay server refuses a jump past what an actor
-        # can have in flight (replay_server.dedup.max_seq_ahead)
-        self.unacked = UnackedEpisodes(max_span=max(1, self.cfg.max_held_episodes))
-        self.episodes_resent = 0
-        self.messages_resent = 0
-        self.acks_other = 0  # acks for another sender (a predecessor with this actor id)
-        self._replay_losses = 0  # liveliness deletions of the replay server's token heard (callback thread)
-        self._losses_seen = 0
-        self._missing_since: float | None = None  # since when no replay server has been reachable (None: one is)
-        self._paused_said = False
-        self.env_steps = 0
-        self.episodes = 0
-        self.flow_waits = 0
-        self._success: deque = deque(maxlen=100)
         self._started = time.monotonic()
         self._step_time = 0.0
         self._next_stats = 0.0  # when step_round next publishes stats
-        self._pub = session.declare_publisher(
-            key_episodes(run_id), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
-        )
+        # Held, unacknowledged and resent episodes, acks and the replay server's flow control (actors/delivery.py).
+        self.delivery = EpisodeDelivery(session, run_id, self.actor_id, self.cfg.max_held_episodes,
+                                        self.cfg.ack_timeout_s, self.run_cfg.start_timeout_s, self.rejections, stop,
+                                        self._say)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "actor", self.ident))
         rej = self.rejections
         self._subs = [
             session.declare_subscriber(key_weights(run_id), self.weights.on_sample),
-            session.declare_subscriber(key_stats(run_id, "replay"), guarded(self._on_replay_stats, rej, "replay_stats")),
             session.declare_subscriber(key_control(run_id), guarded(self._on_control, rej, "control")),
-            session.declare_subscriber(key_ack(run_id, self.actor_id), guarded(self._on_ack, rej, "ack")),
-            session.liveliness().declare_subscriber(
-                key_alive(run_id, "replay"), guarded(self._on_replay_alive, rej, "liveliness"), history=True
-            ),
             session.liveliness().declare_subscriber(
                 key_alive(run_id, "learner"), guarded(self._on_learner_alive, rej, "liveliness"), history=True
             ),
@@ -340,35 +303,9 @@ class ActorProcess:
         return w is not None
 
     # ------------------------------------------------------------------ callbacks
-    def _on_replay_stats(self, sample: zenoh.Sample) -> None:
-        allowed = Stats.decode(sample.payload.to_bytes()).values.get("insert_allowed", True)
-        if type(allowed) is not bool:  # the string "false" is no permission to insert, nor a refusal
-            raise MessageError(f"values: insert_allowed {allowed!r} is not a bool", reason="insert_allowed.type")
-        if allowed:
-            self._flow_open.set()
-        else:
-            self._flow_open.clear()
-
     def _on_control(self, sample: zenoh.Sample) -> None:
         if Control.decode(sample.payload.to_bytes()).command == "stop":
             self.stop.set()
-
-    def _on_ack(self, sample: zenoh.Sample) -> None:
-        ack = Ack.decode(sample.payload.to_bytes())
-        if ack.actor_id != self.actor_id:
-            raise MessageError(f"actor_id: {ack.actor_id} on actor {self.actor_id}'s ack key", reason="actor_id.mismatch")
-        if ack.sender != self.sender:
-            self.acks_other += 1  # for a predecessor with this id: not ours to forget
-            return
-        self.unacked.ack(ack.seq, ack.got)
-
-    def _on_replay_alive(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._replay_alive.set()
-        else:
-            self._replay_losses += 1  # what was put before may be lost with the link: resend when one is back
-            self._replay_alive.clear()
-            self._flow_open.set()  # a gone server's hold-back is void; the next one says its own at once
 
     # ------------------------------------------------------------------ acting
     def _refresh_policy(self) -> None:
@@ -382,21 +319,17 @@ class ActorProcess:
         the next episodes (exploration noise, random actions, grasped starts); returns the change as logged ('' when
         none). Weights that do not say their env steps (0) leave the phase as it is."""
         w = self.weights.latest
-        if not self._phases or w is None or w.env_steps <= 0:
+        if not self.schedule.phases or w is None or w.env_steps <= 0:
             return ""
-        phase = phase_at(self._phases, w.env_steps)
-        if phase == self._phase:
+        got = self.schedule.step(w.env_steps)
+        if got is None:
             return ""
-        self._phase = phase
-        new = settings_at(self._phases, w.env_steps, "actor")
-        eff = {**self._schedule_base, **new}
+        phase, _, change, at = got
+        eff = self.schedule.effective()
         self.exploration = (eff["noise_eps"], eff["random_eps"])
-        if "grasp_start_prob" in keys_used(self._phases):
+        if "grasp_start_prob" in keys_used(self.schedule.phases):
             for env in self.envs:
                 set_grasp_start_prob(env, eff["grasp_start_prob"])
-        change = describe_change(self._schedule_settings, new, self._schedule_base)
-        self._schedule_settings = new
-        at = self._phases[phase - 1].at_env_steps if phase else 0
         self._say(f"schedule: phase {phase} (from {at} env steps) at the run's {w.env_steps} env steps"
                   + (f": {change}" if change else ": no actor setting changes"))
         return change
@@ -443,9 +376,7 @@ class ActorProcess:
 
     # ------------------------------------------------------------------ the loop
     def replay_reachable(self) -> bool:
-        """A replay server is alive (its liveliness token) and our episodes publisher matches its subscriber: an
-        episode put now reaches it."""
-        return self._replay_alive.is_set() and self._pub.matching_status.matching
+        return self.delivery.reachable()
 
     def run(self) -> None:
         """Collect and send rounds until stopped. While no replay server is reachable the rounds are held (up to
@@ -454,122 +385,17 @@ class ActorProcess:
         self.fetch_weights()
         first = True
         while not self.stop.is_set():
-            if not self._ready_for_round():
+            if not self.delivery.ready_for_round(self._stats_if_due):
                 break
             seed = self._first_seed if first else None
             first = False
             self.step_round(seed)
 
-    def _ready_for_round(self) -> bool:
-        """Wait until the next round may start: a replay server reachable (what is held sent first) and its rate
-        limiter open, or none but room in the hold. False when stopped; TimeoutError after start_timeout_s
-        without a replay server."""
-        while not self.stop.is_set():
-            now = time.monotonic()
-            if self.replay_reachable():
-                self._replay_back(now)
-                if self._flow_open.is_set():
-                    return True
-                self.flow_waits += 1
-                # Flow control: the replay server's stats message that re-opens inserts releases us (or its loss).
-                while not self._flow_open.wait(0.1) and not self.stop.is_set() and self.replay_reachable():
-                    self._stats_if_due()
-                continue
-            self._replay_missing(now)
-            if not self._hold_full():
-                return True  # collect, and hold the round
-            if not self._paused_said:
-                self._paused_said = True
-                self._say(f"holding {len(self.held)} episodes (--max-held-episodes): paused until a replay server "
-                          "is back")
-            self._stats_if_due()
-            self.stop.wait(0.05)  # not the token's event: set while the publisher does not match yet, it would spin
-        return False
-
-    def _replay_missing(self, now: float) -> None:
-        timeout = self.run_cfg.start_timeout_s
-        if self._missing_since is None:
-            self._missing_since = now
-            self._say(f"no replay server alive for run {self.run_id!r}: holding what is collected (up to "
-                      f"{self.held.capacity} episodes, then pausing; giving up after {timeout:g} s, --start-timeout-s)")
-        if now - self._missing_since >= timeout:
-            raise TimeoutError(
-                f"actor {self.ident}: no replay server alive for run {self.run_id!r} for {timeout:g} s "
-                f"(start_timeout_s); {len(self.held)} held episodes not sent"
-            )
-
-    def _hold_full(self) -> bool:
-        """max_held_episodes bounds what is held and what is unacknowledged together."""
-        return len(self.held) + len(self.unacked) >= self.held.capacity
-
-    def _trim(self) -> None:
-        """Within max_held_episodes: the oldest unacknowledged go first (they are older than anything held)."""
-        while len(self.held) + len(self.unacked) > self.held.capacity and self.unacked.drop_oldest():
-            pass
-
-    def _replay_back(self, now: float) -> None:
-        resend = self._missing_since is not None
-        if resend:
-            sending = f": sending {len(self.held)} held episodes" if len(self.held) else ""
-            unacked = f", resending {len(self.unacked)} unacknowledged" if len(self.unacked) else ""
-            self._say(f"a replay server is alive after {now - self._missing_since:.1f} s{sending}{unacked}")
-            self._missing_since, self._paused_said = None, False
-        self._deliver(now, resend)
-
-    def _deliver(self, now: float, resend: bool = False) -> None:
-        """Before anything new: resend what is unacknowledged (after a loss of the replay server, or when its oldest
-        has waited ack_timeout_s), then send what is held, oldest first."""
-        losses = self._replay_losses
-        if resend or losses != self._losses_seen or self.unacked.due(now, self.cfg.ack_timeout_s):
-            self._losses_seen = losses
-            self._resend_unacked(now)
-        else:
-            self._resend_unacked(now, gaps_only=True)  # what an ack showed missing (a loss liveliness missed)
-        self._send_held()
-
-    def _resend_unacked(self, now: float, gaps_only: bool = False) -> None:
-        for u in self.unacked.take_gaps(now) if gaps_only else self.unacked.for_resend(now):
-            if not self.replay_reachable() or self.stop.is_set():
-                break
-            self._pub.put(u.payload)
-            self.messages_resent += 1
-            self.episodes_resent += u.n
-
-    def _send_held(self) -> None:
-        """What is held, oldest first, while the replay server stays reachable."""
-        while self.held.oldest() is not None and self.replay_reachable() and not self.stop.is_set():
-            eps = self.held.pop_oldest()
-            self._send(eps)
-            self.held_episodes_sent += eps.n
-
-    def _send(self, eps: Episodes) -> None:
-        """Number the message, keep it until acknowledged, put it."""
-        self.seq += 1
-        keep = self.held.capacity > 0  # max_held_episodes 0: keep nothing, resend nothing
-        if keep:
-            self.unacked.make_room(self.seq)
-        resend_from = self.unacked.resend_from(self.seq) if keep else self.seq  # the older ones are given up
-        eps = dataclasses.replace(eps, sender=self.sender, seq=self.seq, resend_from=resend_from)
-        payload = eps.encode()
-        if keep:
-            self.unacked.add(self.seq, eps.n, payload, time.monotonic())  # before the put: its ack cannot come first
-            self._trim()
-        self._pub.put(payload)
-        self.env_steps += eps.n * eps.horizon
-        self.episodes += eps.n
-        self._success.extend(eps.success.tolist())
-
     def step_round(self, seed: int | None = None) -> int:
         """One round: collect M episodes; put them on the episodes key (after what is held) when a replay server is
         reachable, else hold them; publish stats when due. Returns the env steps done (sent or held)."""
         eps = self.collect(seed)
-        if self.replay_reachable():
-            self._deliver(time.monotonic())
-            self._send(eps)
-        else:
-            self.held.add(eps)  # the oldest beyond max_held_episodes are dropped (and counted)
-            self._trim()
-            self._replay_missing(time.monotonic())  # the wait starts (and is said) with the first round held
+        self.delivery.deliver(eps)
         self._stats_if_due()
         return eps.n * eps.horizon
 
@@ -588,12 +414,11 @@ class ActorProcess:
 
     def publish_stats(self) -> None:
         elapsed = max(1e-9, time.monotonic() - self._started)
+        d = self.delivery
         values = {
-            "env_steps": self.env_steps,
-            "episodes": self.episodes,
-            "env_steps_per_s": self.env_steps / elapsed,
-            "stepping_steps_per_s": self.env_steps / max(1e-9, self._step_time),
-            "success": float(np.mean(self._success)) if self._success else float("nan"),
+            **d.stats_values(),
+            "env_steps_per_s": d.env_steps / elapsed,
+            "stepping_steps_per_s": d.env_steps / max(1e-9, self._step_time),
             "policy_version": self.policy.version if self.policy is not None else 0,
             "incarnation": self._policy_weights.incarnation if self._policy_weights is not None else 0,
             "start_weights_s": None if self.weights.held_at is None else self.weights.held_at - self._t_start,
@@ -601,25 +426,13 @@ class ActorProcess:
             "weights_stale": self.weights.stale,
             **self.rejections.stats_values(),
             "weights_via_shm": self.weights.via_shm,
-            "flow_waits": self.flow_waits,
-            "insert_allowed": self._flow_open.is_set(),
-            "waiting_for_replay": self._missing_since is not None,
-            "episodes_held": len(self.held),
-            "episodes_dropped": self.held.dropped + self.unacked.dropped,
-            "held_episodes_sent": self.held_episodes_sent,
-            "sender": self.sender,
-            "last_seq": self.seq,
-            "acked_seq": self.unacked.acked_upto,
-            "episodes_unacked": len(self.unacked),
-            "episodes_resent": self.episodes_resent,
-            "messages_resent": self.messages_resent,
-            "acks_other": self.acks_other,
-            "schedule_phase": self._phase,
+            "schedule_phase": self.schedule.phase,
         }
         self._stats_pub.put(Stats("actor", self.ident, values).encode())
 
     def close(self) -> None:
-        for e in [*self._subs, self._token, self._pub, self._stats_pub]:
+        self.delivery.close()
+        for e in [*self._subs, self._token, self._stats_pub]:
             try:
                 e.undeclare()
             except Exception:  # noqa: BLE001

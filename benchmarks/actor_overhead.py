@@ -86,7 +86,7 @@ def measure(env_id: str, seconds: float, block: int, children: Children, session
     blocks: list[dict] = []
     try:
         wait_for(lambda: actor.weights.latest is not None, 30.0, "weights from the replay child")
-        wait_for(actor._replay_alive.is_set, 30.0, "the replay server's liveliness token")
+        wait_for(actor.delivery._replay_alive.is_set, 30.0, "the replay server's liveliness token")
         for _ in range(2):  # warm-up: the policy (not start-up random actions) acts, caches are warm
             for f in sides.values():
                 f()

@@ -90,7 +90,7 @@ def _pid(run_dir: Path, role: str) -> int | None:
 def _flags(total: int, seed: int) -> list[str]:
     return ["--env", "FetchReach-v4", "--total-env-steps", str(total), "--eval-every", "2000", "--eval-episodes", "20",
             "--seed", str(seed), "--log-every-s", "1", "--snapshot", "on", "--snapshot-every-s", "2",
-            "--checkpoint-every-s", "5", "--stats-every-s", "0.2"]
+            "--checkpoint-every-s", "5", "--actor-stats-every-s", "0.2", "--replay-stats-every-s", "0.2"]
 
 
 def _train(run_dir: Path, flags: list[str], out_path: Path) -> subprocess.Popen:

@@ -122,7 +122,7 @@ def _behaviour(kind: str, episodes: int, checkpoint: str = "", seed0: int = 0, g
     policy = None
     env_id = "robosuite:TwoArmLift"
     if checkpoint:
-        from learner.learner import weights_from_checkpoint
+        from learner.policy_files import weights_from_checkpoint
 
         weights, state = weights_from_checkpoint(checkpoint)
         env_id, options, policy = state["env"], dict(state.get("env_options") or {}), NumpyPolicy(weights)

@@ -95,6 +95,7 @@ def run(quick: bool = False) -> dict:
     from common.config import ZenohConfig, resolve
     from common.envs import EnvSpec
     from common.transport import open_session
+    from learner.batch_source import InProcessBatchSource
     from learner.learner import Learner
 
     say(NAME, load_note())
@@ -111,7 +112,9 @@ def run(quick: bool = False) -> dict:
             for i, (name, over) in enumerate(SIDES.items()):
                 toml = {"env": {"env": ENV}, "learner": {"synergy": est if "synergy_reward" in over else "", **over}}
                 cfgs = resolve(["run", "env", "zenoh", "replay", "learner"], None, toml)
-                learners[name] = Learner(cfgs, spec, None, session, bench_run_id(NAME) + f"-{i}", Path(tmp) / f"run{i}",
+                # batches are handed to train_step directly: the source is only the learner's interface's holder
+                idle = InProcessBatchSource(None, cfgs["learner"].batch_size)
+                learners[name] = Learner(cfgs, spec, idle, session, bench_run_id(NAME) + f"-{i}", Path(tmp) / f"run{i}",
                                          threading.Event())
             torch.set_num_threads(1)
             for learner in learners.values():  # warm-up: first-call costs (imports, allocator) out of the windows

@@ -574,27 +574,40 @@ def _positive(cfg: Any, *names: str) -> None:
             raise ConfigError(f"{n}: must be > 0, got {v}")
 
 
-def flag_name(name: str) -> str:
-    return "--" + name.replace("_", "-")
+def shared_field_names() -> set[str]:
+    """Field names that more than one section has (their flags carry the section's prefix)."""
+    seen: dict[str, int] = {}
+    for cls in SECTIONS.values():
+        for f in dataclasses.fields(cls):
+            seen[f.name] = seen.get(f.name, 0) + 1
+    return {name for name, n in seen.items() if n > 1}
+
+
+def flag_dest(section: str, name: str) -> str:
+    """The argparse dest of a field's flag: the field's name, prefixed with its section's where another section has
+    a field of the same name (`[actor] stats_every_s` -> --actor-stats-every-s, `[replay]`'s -> --replay-...)."""
+    return f"{section}_{name}" if name in shared_field_names() else name
+
+
+def flag_name(section: str, name: str) -> str:
+    return "--" + flag_dest(section, name).replace("_", "-")
 
 
 def add_config_args(parser: argparse.ArgumentParser, sections: list[str]) -> None:
-    """Add one flag per field of the named sections. Defaults are left unset so a TOML file can fill them."""
-    seen: set[str] = set()
+    """Add one flag per field of the named sections (`flag_name`). Defaults are left unset so a TOML file can fill
+    them."""
     for sec in sections:
         group = parser.add_argument_group(sec)
         for f in dataclasses.fields(SECTIONS[sec]):
-            if f.name in seen:
-                continue
-            seen.add(f.name)
             kind = _field_type(SECTIONS[sec], f)
             help_ = f"{f.metadata.get('help', '')} (default: {_default(f)!r})"
+            flag, dest = flag_name(sec, f.name), flag_dest(sec, f.name)
             if kind is bool:
-                group.add_argument(flag_name(f.name), action=argparse.BooleanOptionalAction, default=None, help=help_)
+                group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_)
             elif kind is list:
-                group.add_argument(flag_name(f.name), action="append", default=None, help=help_, metavar="ENDPOINT")
+                group.add_argument(flag, dest=dest, action="append", default=None, help=help_, metavar="ENDPOINT")
             else:
-                group.add_argument(flag_name(f.name), type=kind, default=None, help=help_)
+                group.add_argument(flag, dest=dest, type=kind, default=None, help=help_)
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -619,20 +632,38 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config: {path} is not valid TOML: {e}") from None
 
 
-def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: dict | None = None) -> dict[str, Any]:
-    """Build the named configs from dataclass defaults, then the TOML dict, then flags. Validates each."""
-    toml = dict(toml or {})
-    flat: dict[str, Any] = {}
+def toml_by_section(toml: dict) -> dict[str, dict[str, Any]]:
+    """The TOML's keys, each under the section it belongs to. A table is a section's ([run], [env], ...): its keys
+    must be that section's fields. A key outside every table is taken when exactly one section has a field of that
+    name. Anything else is a ConfigError naming table and key."""
+    fields = {sec: {f.name for f in dataclasses.fields(cls)} for sec, cls in SECTIONS.items()}
+    out: dict[str, dict[str, Any]] = {sec: {} for sec in SECTIONS}
     for key, value in toml.items():
-        if isinstance(value, dict) and key in SECTIONS:
+        if isinstance(value, dict):
+            if key not in SECTIONS:
+                raise ConfigError(f"[{key}]: unknown table (tables: {', '.join(SECTIONS)})")
             for k, v in value.items():
-                flat[k.replace("-", "_")] = v
-        else:
-            flat[key.replace("-", "_")] = value
-    known = {f.name for cls in SECTIONS.values() for f in dataclasses.fields(cls)}
-    for k in flat:
-        if k not in known:
-            raise ConfigError(f"{k}: unknown config key")
+                name = k.replace("-", "_")
+                if name not in fields[key]:
+                    owners = [s for s, names in fields.items() if name in names]
+                    where = f" (it belongs to [{'], ['.join(owners)}])" if owners else ""
+                    raise ConfigError(f"[{key}] {k}: unknown key of table [{key}]{where}")
+                out[key][name] = v
+            continue
+        name = key.replace("-", "_")
+        owners = [s for s, names in fields.items() if name in names]
+        if not owners:
+            raise ConfigError(f"{key}: unknown config key")
+        if len(owners) > 1:
+            raise ConfigError(f"{key}: a field of [{'] and ['.join(owners)}]: put it under the table it is meant for")
+        out[owners[0]][name] = value
+    return out
+
+
+def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: dict | None = None) -> dict[str, Any]:
+    """Build the named configs from dataclass defaults, then the TOML dict (`toml_by_section`), then flags.
+    Validates each."""
+    by_sec = toml_by_section(dict(toml or {}))
     out: dict[str, Any] = {}
     for sec in sections:
         cls = SECTIONS[sec]
@@ -640,21 +671,22 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
         for f in dataclasses.fields(cls):
             kind = _field_type(cls, f)
             v = _default(f)
-            if f.name in flat:
-                v = _coerce(f.name, flat[f.name], kind)
-            if args is not None and getattr(args, f.name, None) is not None:
-                v = getattr(args, f.name)
+            if f.name in by_sec[sec]:
+                v = _coerce(f.name, by_sec[sec][f.name], kind)
+            flag = getattr(args, flag_dest(sec, f.name), None) if args is not None else None
+            if flag is not None:
+                v = flag
             values[f.name] = v
         cfg = cls(**values)
         cfg.validate()
         out[sec] = cfg
-    _derive_request_limits(out, flat)
+    _derive_request_limits(out, by_sec["learner"])
     _validate_across(out)
     return out
 
 
 GRASP_START_ENVS = ("robosuite:Lift", "robosuite:TwoArmLift", "FetchPickAndPlace-v4")  # envs with a scripted grasped start
-def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:
+def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:  # flat: the TOML's [learner] keys
     """The replay server's per-request limits left at 0 come from the run's learner config (its section when resolved
     here, else the TOML's keys, else the defaults): the learner's requests are the only ones it has to serve."""
     rc = cfgs.get("replay")

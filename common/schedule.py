@@ -126,3 +126,28 @@ def describe_change(before: dict[str, float], after: dict[str, float], base: dic
         if old != new:
             bits.append(f"{k} {old:g} -> {new:g}")
     return ", ".join(bits)
+
+
+class ScheduleFollower:
+    """One component's way through the phases: `step(env_steps)` returns None while the phase holds, else
+    (phase, its settings for `component`, the change as a line, the env step the phase began at). `base` is the
+    component's config values of the keys a phase may set (`describe_change`'s base)."""
+
+    def __init__(self, phases: tuple[Phase, ...], component: str, base: dict[str, float]) -> None:
+        self.phases, self.component, self.base = phases, component, base
+        self.phase = 0  # phases applied so far
+        self.settings: dict[str, float] = {}
+
+    def step(self, env_steps: int) -> tuple[int, dict[str, float], str, int] | None:
+        phase = phase_at(self.phases, env_steps)
+        if phase == self.phase:
+            return None
+        self.phase = phase
+        new = settings_at(self.phases, env_steps, self.component)
+        change = describe_change(self.settings, new, self.base)
+        self.settings = new
+        return phase, new, change, (self.phases[phase - 1].at_env_steps if phase else 0)
+
+    def effective(self) -> dict[str, float]:
+        """The base values with the current phase's settings over them."""
+        return {**self.base, **self.settings}

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     policy, meta = None, {}
     if ckpt is not None:
         from common.policy import NumpyPolicy
-        from learner.learner import weights_from_checkpoint
+        from learner.policy_files import weights_from_checkpoint
 
         weights, state = weights_from_checkpoint(ckpt)
         policy = NumpyPolicy(weights)

@@ -24,7 +24,24 @@ Batch = dict  # name -> np.ndarray [B, ...] for name in BATCH_FIELDS
 
 
 class BatchSource(Protocol):
+    """All the learner asks of where its batches come from (it probes nothing else)."""
+
+    norm_rows: int  # normaliser rows of new episodes asked for with each batch (0: none; LearnerConfig.norm_rows_per_reply)
+    n_step: int  # the n of the n-step returns asked for (1: one-step transitions)
+    gamma: float  # their discount (n_step > 1)
+    rejections: Rejections  # what the source turned away, by reason (the learner's Stats publish it)
+
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None: ...
+
+    def transport_values(self) -> dict[str, int]:
+        """Figures of how batches travel, for the learner's Stats ({} when they do not travel)."""
+        ...
+
+    def rng_state(self) -> dict | None:
+        """The sampler's RNG state when it lives in this process (a checkpoint keeps it), else None."""
+        ...
+
+    def set_rng_state(self, state: dict) -> None: ...
 
     def close(self) -> None: ...
 
@@ -63,6 +80,10 @@ class InProcessBatchSource:
         self.batch_size = batch_size
         self.norm_rows = norm_rows
         self.n_step, self.gamma = n_step, gamma
+        self.rejections = Rejections("learner")  # nothing to turn away in process; kept for the interface
+
+    def transport_values(self) -> dict[str, int]:
+        return {}
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
         b = self.service.sample(self.batch_size, 1, timeout=timeout, norm_rows=self.norm_rows, n_step=self.n_step,
@@ -171,6 +192,16 @@ class ZenohBatchSource:
         if self.spec is not None:
             check_batches(batches, self.spec, self.batch_size, self.batches_per_reply, self.max_abs_value)
         return batches
+
+    def transport_values(self) -> dict[str, int]:
+        """Batch replies taken so far, and how many of them arrived in Zenoh shared memory."""
+        return {"batch_replies": self.replies, "batch_replies_via_shm": self.replies_via_shm}
+
+    def rng_state(self) -> dict | None:
+        return None  # the sampler's RNG lives in the replay server (its snapshot keeps it)
+
+    def set_rng_state(self, state: dict) -> None:
+        pass
 
     def next_batch(self, timeout: float) -> tuple[Batch, ReplayStatus] | None:
         try:

@@ -72,26 +72,26 @@ def test_every_seq_is_inserted_exactly_once_across_lost_acks_and_a_replay_restar
         stack.callback(lambda: thread.join(timeout=60))
         stack.callback(stop.set)
         thread.start()
-        wait_until(lambda: actor.unacked.acked_upto >= 2, timeout=120, what="the first acks")
+        wait_until(lambda: actor.delivery.unacked.acked_upto >= 2, timeout=120, what="the first acks")
 
         on_ack = svc.on_ack
         svc.on_ack = lambda ack: None  # the acks are lost (a dying link): the actor resends after ack_timeout_s
-        wait_until(lambda: actor.messages_resent >= 2 and svc.duplicate_messages >= 2, timeout=120,
+        wait_until(lambda: actor.delivery.messages_resent >= 2 and svc.duplicate_messages >= 2, timeout=120,
                    what="resends after the ack timeout, deduplicated")
         svc.on_ack = on_ack
         front.close()  # the front end goes away with some messages unacknowledged
-        wait_until(lambda: len(actor.held) >= 2, timeout=120, what="the actor holding while no replay server")
-        resent = actor.messages_resent
+        wait_until(lambda: len(actor.delivery.held) >= 2, timeout=120, what="the actor holding while no replay server")
+        resent = actor.delivery.messages_resent
         front = FrontEnd(ep, svc)  # ... and comes back on the same service (its dedup table)
-        wait_until(lambda: actor.messages_resent > resent and len(actor.held) == 0, timeout=120,
+        wait_until(lambda: actor.delivery.messages_resent > resent and len(actor.delivery.held) == 0, timeout=120,
                    what="the unacknowledged resent and the held sent")
-        wait_until(lambda: actor.seq >= actor.unacked.acked_upto > 0 and len(actor.unacked) == 0 and
-                   svc.buffer.episodes_inserted == 2 * actor.unacked.acked_upto, timeout=120,
+        wait_until(lambda: actor.delivery.seq >= actor.delivery.unacked.acked_upto > 0 and len(actor.delivery.unacked) == 0 and
+                   svc.buffer.episodes_inserted == 2 * actor.delivery.unacked.acked_upto, timeout=120,
                    what="every message acknowledged")
         stop.set()
         thread.join(timeout=60)
         assert not thread.is_alive()
-        last = actor.unacked.acked_upto
+        last = actor.delivery.unacked.acked_upto
         wait_until(lambda: len({s for s, _ in put if s <= last}) == last, timeout=30, what="the router's copy")
         first_copy = {}
         for seq, digests in put:
@@ -100,7 +100,7 @@ def test_every_seq_is_inserted_exactly_once_across_lost_acks_and_a_replay_restar
         stored = sorted(_digest(svc.buffer.obs[i]) for i in range(svc.buffer.n_episodes))
         assert stored == expected  # each seq's episodes once, none twice, none missing
         assert sorted(first_copy) == list(range(1, max(first_copy) + 1))  # seqs 1, 2, 3, ... with no hole
-        assert svc.episode_gaps == 0 and svc.rejected == 0 and actor.unacked.dropped == 0 and actor.held.dropped == 0
+        assert svc.episode_gaps == 0 and svc.rejected == 0 and actor.delivery.unacked.dropped == 0 and actor.delivery.held.dropped == 0
         dup = sum(1 for s, _ in put if s <= last) - last
         assert svc.duplicate_messages == dup >= 2  # every resend that arrived was recognised
 
@@ -143,23 +143,23 @@ def test_a_forged_message_with_a_victims_id_and_sender_does_not_silence_it(fetch
     svc.rejections._log = lambda line: None
     with _run_actor(_cfgs(60.0), svc) as (victim, _, ep), \
             open_session(ZenohConfig(mode="client", connect=[ep])) as attacker:
-        wait_until(lambda: victim.unacked.acked_upto >= 2, timeout=120, what="the victim's first acks")
-        c = svc.senders.contiguous(0, victim.sender)
+        wait_until(lambda: victim.delivery.unacked.acked_upto >= 2, timeout=120, what="the victim's first acks")
+        c = svc.senders.contiguous(0, victim.delivery.sender)
         tiny = make_episodes(1, 2, actor_id=0)  # another env's shape: fails validation
         pub = attacker.declare_publisher(key_episodes(RUN))
         for seq in (2**62, c + 1, c + 2):
-            pub.put(dataclasses.replace(tiny, sender=victim.sender, seq=seq).encode())
-        wrong = Episodes.decode(dataclasses.replace(tiny, sender=victim.sender + 1, seq=1).encode())
+            pub.put(dataclasses.replace(tiny, sender=victim.delivery.sender, seq=seq).encode())
+        wrong = Episodes.decode(dataclasses.replace(tiny, sender=victim.delivery.sender + 1, seq=1).encode())
         pub.put(wrong.encode())
         wait_until(lambda: svc.rejected >= 4, timeout=30, what="the forged messages rejected")
         counts = svc.rejections.counts()
         assert counts["episodes.seq.ahead"] == 1 and svc.duplicate_messages == 0
         assert sum(n for k, n in counts.items() if k.startswith("episodes.")) == 4
-        seq_then, stored_then = victim.seq, svc.buffer.episodes_inserted
-        wait_until(lambda: victim.unacked.acked_upto >= seq_then + 5, timeout=120,
+        seq_then, stored_then = victim.delivery.seq, svc.buffer.episodes_inserted
+        wait_until(lambda: victim.delivery.unacked.acked_upto >= seq_then + 5, timeout=120,
                    what="the victim's later messages acknowledged")
         assert svc.buffer.episodes_inserted >= stored_then + 2 * 5  # stored, not dropped as duplicates
-        assert svc.duplicate_messages == 0 and victim.unacked.dropped == 0 and victim.messages_resent == 0
+        assert svc.duplicate_messages == 0 and victim.delivery.unacked.dropped == 0 and victim.delivery.messages_resent == 0
         pub.undeclare()
 
 
@@ -181,9 +181,9 @@ def test_a_message_lost_in_the_middle_is_resent_at_once_not_forgotten(fetch):
 
     svc.insert_payload = lossy
     with _run_actor(cfgs, svc) as (actor, _, _):
-        wait_until(lambda: svc.senders.contiguous(0, actor.sender) >= 6, timeout=120,
+        wait_until(lambda: svc.senders.contiguous(0, actor.delivery.sender) >= 6, timeout=120,
                    what="the lost seq resent and the contiguous seq past it")
-        assert lost == [3] and actor.messages_resent >= 1
-        wait_until(lambda: svc.buffer.episodes_inserted == 2 * svc.senders.contiguous(0, actor.sender), timeout=60,
+        assert lost == [3] and actor.delivery.messages_resent >= 1
+        wait_until(lambda: svc.buffer.episodes_inserted == 2 * svc.senders.contiguous(0, actor.delivery.sender), timeout=60,
                    what="each seq stored once")
-        assert svc.rejected == 0 and actor.unacked.dropped == 0
+        assert svc.rejected == 0 and actor.delivery.unacked.dropped == 0

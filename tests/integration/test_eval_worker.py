@@ -14,7 +14,7 @@ from common.messages import Weights
 from common.normalizer import Normalizer
 from common.policy import NumpyPolicy
 from learner.eval_worker import EvalWorker, EvalWorkerError, read_frame, write_frame
-from learner.learner import Evaluator, _EvalJob
+from learner.evaluator import EvalJob, Evaluator
 from learner.networks import Actor
 from tests.conftest import wait_until
 
@@ -102,7 +102,7 @@ def test_snapshots_queue_up_behind_a_running_evaluation_instead_of_being_skipped
     ev = Evaluator(ENV, {}, EPISODES, seed=0, in_child=True, backlog=4)
     try:
         for i in range(4):
-            assert ev.submit(_EvalJob(100 * (i + 1), i + 1, _weights(spec, version=i + 1), 10 + i, float(i)))
+            assert ev.submit(EvalJob(100 * (i + 1), i + 1, _weights(spec, version=i + 1), 10 + i, float(i)))
         got = []
         wait_until(lambda: got.extend(_drain(ev)) or len(got) == 4, timeout=60, what="four evaluations")
         assert [job.env_steps for job, _ in got] == [100, 200, 300, 400] and ev.skipped == 0

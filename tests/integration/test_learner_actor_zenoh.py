@@ -13,8 +13,9 @@ from common.config import resolve
 from common.envs import env_spec, make_env, reward_fn
 from common.messages import key_control, key_weights
 from learner.batch_source import ZenohBatchSource
-from learner.learner import Learner, weights_from_checkpoint
+from learner.learner import Learner
 from learner.metrics import read_metrics
+from learner.policy_files import weights_from_checkpoint
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
 from tests.conftest import wait_until

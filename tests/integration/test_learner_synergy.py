@@ -122,11 +122,11 @@ def test_annealed_lambda_reaches_the_rewards_and_the_metrics(tmp_path, source):
             assert learner.agent.clip_return == pytest.approx((-50.0, 0.1 * 5.0 / 0.02))
             seen, clips = [], []
             for env_steps in (500, 2000, 3500):
-                learner.env_steps_offset = env_steps - learner.env_steps + learner.env_steps_offset
+                learner.steps.offset += env_steps - learner.env_steps
                 assert learner.env_steps == env_steps
-                learner._synergy_rows.clear()
+                learner.synergy_tally.take(None, None)  # the tally starts over
                 _train(learner, source, 2)
-                bonus = [b for *_, b, _loss in learner._synergy_rows]
+                bonus = [b for *_, b, _loss in learner.synergy_tally.rows]
                 learner._row(learner.env_steps, learner.policy_version, None)
                 seen.append((read_metrics(tmp_path / "metrics.csv")[-1]["synergy_weight"], bonus))
                 clips.append(learner.agent.clip_return)

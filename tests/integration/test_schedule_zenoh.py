@@ -59,7 +59,7 @@ def test_learner_and_actor_follow_the_schedule_by_the_runs_env_steps(zenoh_pair,
     try:
         def at(env_steps: int) -> None:
             """The run at `env_steps`: the learner applies its phase and publishes; the actor holds those weights."""
-            learner.env_steps_offset = env_steps - learner._replay_seen
+            learner.steps.offset = env_steps - learner.steps.seen
             learner.apply_schedule()
 
             published: set = set()
@@ -96,7 +96,7 @@ def test_learner_and_actor_follow_the_schedule_by_the_runs_env_steps(zenoh_pair,
         wait_until(lambda: hub.put(key_weights(RUN), stale.encode()) or actor.weights.latest.order == stale.order,
                    timeout=30, interval=0.1, what="weights without env steps at the actor")
         assert actor.weights.latest.env_steps == 0
-        assert actor.apply_schedule() == "" and actor._phase == 2
+        assert actor.apply_schedule() == "" and actor.schedule.phase == 2
 
         out = capsys.readouterr().out
         assert "[learner] schedule: phase 1 (from 1000 env steps) at 1000 env steps: lr_actor 0.001 -> 0.0002" in out

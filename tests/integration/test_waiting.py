@@ -89,27 +89,27 @@ def test_actor_holds_and_learner_waits_while_the_replay_server_is_gone(fetch, tm
         # The actor holds its rounds of 2 episodes: 2, 4, then 6 -> the oldest dropped to keep 5; full: it pauses.
         # A round put just before the server went (never acknowledged) counts against the same bound and goes first,
         # a whole message at a time: the hold still reaches 5 with 1 of its own dropped.
-        wait_until(lambda: actor.held.full, timeout=60, what="the actor's hold to fill")
+        wait_until(lambda: actor.delivery.held.full, timeout=60, what="the actor's hold to fill")
         wait_until(lambda: heard.get("actor", {}).get("episodes_held") == 5, timeout=30, what="the actor's stats")
-        assert len(actor.unacked) == 0 and actor.held.dropped == 1
+        assert len(actor.delivery.unacked) == 0 and actor.delivery.held.dropped == 1
         assert heard["actor"]["waiting_for_replay"] is True
-        assert heard["actor"]["episodes_dropped"] == 1 + actor.unacked.dropped
-        sent = actor.episodes
+        assert heard["actor"]["episodes_dropped"] == 1 + actor.delivery.unacked.dropped
+        sent = actor.delivery.episodes
         # The learner says it waits: a line at once, and its stats.
         wait_until(lambda: heard.get("learner", {}).get("waiting_for") == "replay", timeout=30,
                    what="the learner's stats to say it waits for the replay server")
         assert learner.waiting_for()[0] == "replay"
-        assert actor.episodes == sent and len(actor.held) == 5 and actor.held.dropped == 1  # paused: nothing more
-        held = [e.obs.copy() for e in actor.held]
+        assert actor.delivery.episodes == sent and len(actor.delivery.held) == 5 and actor.delivery.held.dropped == 1  # paused: nothing more
+        held = [e.obs.copy() for e in actor.delivery.held]
         updates = learner.updates
 
         second = ReplayOnItsOwnSession(ep, spec, rfn, cfgs)
         stack.callback(second.close)
-        wait_until(lambda: actor.held_episodes_sent == 5 and second.svc.buffer.episodes_inserted >= 5, timeout=60,
+        wait_until(lambda: actor.delivery.held_episodes_sent == 5 and second.svc.buffer.episodes_inserted >= 5, timeout=60,
                    what="the held episodes at the new replay server")
         # ... first, oldest first, exactly the ones held
         assert np.array_equal(second.svc.buffer.obs[:5], np.concatenate(held))
-        assert second.svc.rejected == 0 and len(actor.held) == 0 and actor.held.dropped == 1
+        assert second.svc.rejected == 0 and len(actor.delivery.held) == 0 and actor.delivery.held.dropped == 1
         wait_until(lambda: learner.updates > updates and learner.waiting_for()[0] == "", timeout=120,
                    what="the learner to train from the new replay server")
         wait_until(lambda: heard.get("learner", {}).get("waiting_for") == "" and

@@ -225,3 +225,58 @@ def test_robosuite_step_flag_reaches_the_env_options_and_names_bad_values():
                 EnvConfig(env="FetchReach-v4", robosuite_step="native")):
         with pytest.raises(ConfigError, match="robosuite_step"):
             bad.validate()
+
+
+def test_every_flag_belongs_to_one_section_and_shared_names_carry_the_prefix():
+    """No two sections share an unprefixed flag: `[actor] stats_every_s` and `[replay] stats_every_s` are
+    --actor-stats-every-s and --replay-stats-every-s, and each changes only its own section."""
+    import dataclasses
+
+    from common.config import SECTIONS, flag_name, shared_field_names
+    from coop.cli import COMPONENT_SECTIONS, build_parser
+
+    assert "stats_every_s" in shared_field_names()
+    flags: dict[str, str] = {}
+    for sec, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            flag = flag_name(sec, f.name)
+            assert flag not in flags, f"{flag}: in [{flags.get(flag)}] and [{sec}]"
+            flags[flag] = sec
+    assert "--stats-every-s" not in flags
+    parser = build_parser()
+    args = parser.parse_args(["train", "--actor-stats-every-s", "0.5", "--replay-stats-every-s", "2"])
+    cfgs = resolve(COMPONENT_SECTIONS["train"], args, {})
+    assert (cfgs["actor"].stats_every_s, cfgs["replay"].stats_every_s) == (0.5, 2.0)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "--stats-every-s", "0.5"])
+
+
+def test_a_toml_key_goes_to_its_own_table_only_and_a_wrong_table_is_named():
+    cfgs = resolve(["actor", "replay"], None, {"actor": {"stats_every_s": 0.25}})
+    assert (cfgs["actor"].stats_every_s, cfgs["replay"].stats_every_s) == (0.25, 1.0)
+    with pytest.raises(ConfigError, match=r"^\[actor\] batch_size: unknown key of table \[actor\] \(it belongs to \[learner\]\)"):
+        resolve(["actor"], None, {"actor": {"batch_size": 64}})
+    with pytest.raises(ConfigError, match=r"^\[learnr\]: unknown table"):
+        resolve(["learner"], None, {"learnr": {"batch_size": 64}})
+    with pytest.raises(ConfigError, match=r"^stats_every_s: a field of \[actor\] and \[replay\]"):
+        resolve(["actor"], None, {"stats_every_s": 0.5})
+    assert resolve(["learner"], None, {"batch_size": 64})["learner"].batch_size == 64  # one owner: taken as its
+
+
+def test_every_toml_in_the_repository_resolves():
+    """Recipes, deploy files and kept run configs use each key under its own table."""
+    from pathlib import Path
+
+    from common.config import SECTIONS, load_toml
+
+    repo = Path(__file__).resolve().parents[2]
+    paths = [p for d in ("deploy", "benchmarks", "docs") for p in (repo / d).rglob("*.toml")]
+    assert len(paths) >= 5
+    for path in paths:
+        data = load_toml(path)
+        if not set(data) & set(SECTIONS):
+            continue  # not a coop config (e.g. a tool's own file)
+        try:
+            resolve([s for s in SECTIONS if s in data], None, data)
+        except ConfigError as e:
+            raise AssertionError(f"{path.relative_to(repo)}: {e}") from None

@@ -20,7 +20,8 @@ from learner.checkpoints import (
     restore_rng,
     rng_state,
 )
-from learner.learner import carry_env_steps, weights_from_checkpoint
+from learner.env_steps import carry_env_steps
+from learner.policy_files import weights_from_checkpoint
 
 
 def _state(updates: int) -> dict:

@@ -79,3 +79,16 @@ def test_config_checks_the_schedule_against_the_env_and_exploration():
     with pytest.raises(ConfigError, match="exploration-by-actor"):
         resolve(["run", "env", "actor"], toml={"run": {"schedule": "10: noise_eps=0.1"}, "env": {"env": "FetchReach-v4"},
                                                "actor": {"exploration_by_actor": "0.2:0.3,0.05:0"}})
+
+
+def test_a_follower_reports_each_phase_once_with_its_change_and_start():
+    from common.schedule import ScheduleFollower
+
+    f = ScheduleFollower(parse_schedule("100: noise_eps=0.1; 200: lr_actor=5e-4, noise_eps=0.05"), "actor",
+                         {"noise_eps": 0.2, "random_eps": 0.3})
+    assert f.step(50) is None and f.effective() == {"noise_eps": 0.2, "random_eps": 0.3}
+    assert f.step(120) == (1, {"noise_eps": 0.1}, "noise_eps 0.2 -> 0.1", 100)
+    assert f.step(150) is None
+    phase, settings, change, at = f.step(250)  # lr_actor belongs to the learner: not this component's
+    assert (phase, settings, change, at) == (2, {"noise_eps": 0.05}, "noise_eps 0.1 -> 0.05", 200)
+    assert f.effective() == {"noise_eps": 0.05, "random_eps": 0.3}

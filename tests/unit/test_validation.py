@@ -143,17 +143,17 @@ def test_spoofed_insert_allowed_is_rejected_by_the_actor_callback():
 
     import zenoh
 
-    from actors.actor import ActorProcess
+    from actors.delivery import EpisodeDelivery
     from common.rejections import Rejections, guarded
 
-    actor = ActorProcess.__new__(ActorProcess)  # only the callback and the state it touches
-    actor._flow_open = threading.Event()
-    actor._flow_open.set()
-    actor.rejections = Rejections("actor", log=lambda line: None)
-    cb = guarded(actor._on_replay_stats, actor.rejections, "replay_stats")
+    delivery = EpisodeDelivery.__new__(EpisodeDelivery)  # only the callback and the state it touches
+    delivery._flow_open = threading.Event()
+    delivery._flow_open.set()
+    rejections = Rejections("actor", log=lambda line: None)
+    cb = guarded(delivery._on_replay_stats, rejections, "replay_stats")
     for v in ("false", 0, None, [False]):
         cb(SimpleNamespace(payload=zenoh.ZBytes(Stats("replay", "0", {"insert_allowed": v}).encode())))
-    assert actor._flow_open.is_set() and actor.rejections.counts() == {
+    assert delivery._flow_open.is_set() and rejections.counts() == {
         "replay_stats.insert_allowed.type": 3, "replay_stats.values.type": 1}
     cb(SimpleNamespace(payload=zenoh.ZBytes(Stats("replay", "0", {"insert_allowed": False}).encode())))
-    assert not actor._flow_open.is_set()
+    assert not delivery._flow_open.is_set()
