@@ -205,7 +205,7 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     _say(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub} {trust}")
     (run_dir / "endpoint.txt").write_text(hub + "\n")  # after the zenoh files: whoever sees it can join
 
-    view = make_view()
+    view = make_view(metrics=run_dir / "metrics.csv", total_env_steps=run.total_env_steps)
     lifeline = Lifeline()
     sup = _Supervisor(run, run_dir, view, lifeline, stop)
     logs = run_dir / "logs"

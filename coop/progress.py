@@ -1,29 +1,58 @@
-"""The live progress view of `coop train`, fed by the learner's output lines.
-
-The learner prints one line per metrics row::
-
-    [learner] total_env_steps=20000 wall_time_s=30.2 env_steps=5800 updates=1998 ... eval_success=0.35 ... final=0
+"""The live progress view of `coop train`, fed by the run's numbers (RUN_DIR/metrics.csv), not by its text.
 
 The launcher reads the learner's stdout and stderr through pipes (`follow`), copies every line into the learner's
 log file, and hands it to a view:
 
 - `PlainProgress` (stdout not a terminal: CI, tests, pipes, `| tee`): every line passes through unchanged, stdout
-  lines to stdout and stderr lines to stderr, so the `[learner] key=value` lines stay line-based and parseable.
+  lines to stdout and stderr lines to stderr; the learner's one line per metrics row
+  (`[learner] total_env_steps=20000 wall_time_s=30.2 env_steps=5800 ...`) stays line-based and greppable.
 - `RichProgress` (a terminal): one live bar with env steps done of the budget, env steps/s, updates/s, the latest
-  evaluation's success rate and an ETA; evaluation results and any other output are printed above it.
+  evaluation's success rate and an ETA, folded from the rows the learner appends to metrics.csv (`MetricsTail`,
+  polled); evaluation results and any other output are printed above it (the learner's row lines are not: the bar
+  shows them).
 
 `COOP_PROGRESS=plain|rich` overrides the choice.
 """
 
 from __future__ import annotations
 
+import csv
 import os
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import IO, Any, Protocol
 
 PREFIX = "[learner] "
+ROW_LINE_PREFIX = PREFIX + "total_env_steps="  # the learner's line per metrics row (learner.Learner._print_progress)
+
+
+class MetricsTail:
+    """The rows appended to a metrics.csv since the last call, as numbers (`parse_value`; empty cells None). Only
+    complete lines are read; the header comes from the file's first line."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._offset = 0
+        self._header: list[str] | None = None
+
+    def new_rows(self) -> list[dict[str, Any]]:
+        with open(self.path, "rb") as fh:
+            fh.seek(self._offset)
+            data = fh.read()
+        end = data.rfind(b"\n")
+        if end < 0:
+            return []
+        self._offset += end + 1
+        rows = []
+        for raw in data[: end + 1].decode("utf-8", errors="replace").splitlines():
+            cells = next(csv.reader([raw]), [])
+            if self._header is None:
+                self._header = cells
+                continue
+            rows.append({k: parse_value(v) for k, v in zip(self._header, cells, strict=False)})
+        return rows
 
 
 def parse_value(text: str) -> int | float | str | None:
@@ -164,12 +193,14 @@ class ProgressState:
 class RichProgress:
     """A live bar on a terminal; evaluation results and other lines are printed above it."""
 
-    def __init__(self, console=None) -> None:
+    def __init__(self, console=None, rows: MetricsTail | None = None, total_env_steps: int | None = None,
+                 poll_s: float = 0.5) -> None:
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.console = console or Console()
         self.state = ProgressState()
+        self.state.total = total_env_steps
         self._lock = threading.Lock()
         self._progress = Progress(
             TextColumn("[bold]train"),
@@ -188,14 +219,37 @@ class RichProgress:
         )
         self._progress.start()
         self._closed = False
+        self._rows = rows
+        self._stop = threading.Event()
+        self._poller = None
+        if rows is not None:
+            self._poller = threading.Thread(target=self._poll, args=(poll_s,), name="progress-rows", daemon=True)
+            self._poller.start()
+
+    def _poll(self, every_s: float) -> None:
+        while not self._stop.wait(every_s):
+            self.poll_once()
+
+    def poll_once(self) -> None:
+        """Fold the rows appended to metrics.csv since the last poll into the bar."""
+        try:
+            rows = self._rows.new_rows() if self._rows is not None else []
+        except OSError:
+            return  # not there yet
+        for row in rows:
+            self.show_row(row)
 
     def feed(self, line: str, stream: str = "out") -> None:
-        fields = parse_progress_line(line) if stream == "out" else None
+        if stream == "out" and line.startswith(ROW_LINE_PREFIX):
+            return  # the learner's row lines: the bar shows the same numbers, from metrics.csv
+        with self._lock:
+            if not self._closed:
+                self._progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+    def show_row(self, fields: dict[str, Any]) -> None:
+        """One metrics.csv row (numbers, None for empty cells) into the bar; an evaluation row is also printed."""
         with self._lock:
             if self._closed:
-                return
-            if not is_progress(fields):
-                self._progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
                 return
             st = self.state
             st.update(fields)
@@ -219,14 +273,20 @@ class RichProgress:
             )
 
     def close(self) -> None:
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(timeout=2.0)
+            self.poll_once()  # the final rows
         with self._lock:
             if not self._closed:
                 self._closed = True
                 self._progress.stop()
 
 
-def make_view(out: IO[str] | None = None, mode: str | None = None) -> ProgressView:
-    """Rich on a terminal, plain otherwise; `mode` (or $COOP_PROGRESS) 'rich' | 'plain' | 'auto' overrides."""
+def make_view(out: IO[str] | None = None, mode: str | None = None, metrics: Path | None = None,
+              total_env_steps: int | None = None) -> ProgressView:
+    """Rich on a terminal, plain otherwise; `mode` (or $COOP_PROGRESS) 'rich' | 'plain' | 'auto' overrides. The rich
+    bar follows `metrics` (RUN_DIR/metrics.csv) towards `total_env_steps`."""
     out = out or sys.stdout
     mode = (mode or os.environ.get("COOP_PROGRESS") or "auto").lower()
     if mode not in ("auto", "rich", "plain"):
@@ -235,7 +295,8 @@ def make_view(out: IO[str] | None = None, mode: str | None = None) -> ProgressVi
     if mode == "rich" or (mode == "auto" and tty):
         from rich.console import Console
 
-        return RichProgress(Console(file=out, force_terminal=True if mode == "rich" else None))
+        return RichProgress(Console(file=out, force_terminal=True if mode == "rich" else None),
+                            rows=MetricsTail(metrics) if metrics is not None else None, total_env_steps=total_env_steps)
     return PlainProgress(out)
 
 

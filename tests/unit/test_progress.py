@@ -90,21 +90,40 @@ def test_state_rates_eta_and_evaluation_rows():
     assert st.env_steps_per_s == pytest.approx((5000 - 2000) / (70.0 - 21.0))
 
 
-def test_rich_view_shows_steps_rates_and_evaluations():
+def test_rich_view_follows_metrics_csv_not_the_learners_lines(tmp_path):
+    """The bar's numbers come from the rows the learner appends to metrics.csv (a row half written is not read);
+    the learner's row lines are not printed (the bar shows them), any other output is."""
     from rich.console import Console
 
+    from coop.progress import MetricsTail
+    from learner.metrics import MetricsWriter
+
+    writer = MetricsWriter(tmp_path, tensorboard=False)
     buf = io.StringIO()
-    view = RichProgress(Console(file=buf, force_terminal=True, width=120, color_system=None))
-    view.feed(START)
-    view.feed(row(1000, 10.0, 100))
-    view.feed(row(2000, 20.0, 300, eval_success="0.5"))
-    view.feed("some other output")
-    view.close()
+    view = RichProgress(Console(file=buf, force_terminal=True, width=120, color_system=None),
+                        rows=MetricsTail(tmp_path / "metrics.csv"), total_env_steps=20000, poll_s=60.0)
+    try:
+        view.feed(START)
+        view.feed(row(9999, 10.0, 100))  # a row line: not the bar's source, not shown
+        writer.write({"wall_time_s": 10.0, "env_steps": 1000, "updates": 100, "eval_success": None})
+        view.poll_once()
+        assert view.state.env_steps == 1000 and view.state.total == 20000
+        writer.write({"wall_time_s": 20.0, "env_steps": 2000, "updates": 300, "eval_success": 0.5, "policy_version": 15})
+        with open(tmp_path / "metrics.csv", "a") as fh:
+            fh.write("30.0,3000")  # a row still being written
+            fh.flush()
+            view.poll_once()
+        assert view.state.env_steps == 2000 and view.state.eval_success == pytest.approx(0.5)
+        view.feed("some other output")
+    finally:
+        view.close()
+        writer.close()
     text = buf.getvalue()
     assert "2,000/20,000 steps" in text
     assert "eval @ 2,000 env steps: success 0.50" in text
     assert "some other output" in text and START in text
-    view.feed(row(3000, 30.0, 400))  # after close: ignored, no error
+    assert "env_steps=9999" not in text
+    view.feed("after close")  # ignored, no error
 
 
 def test_follower_drains_both_streams_into_view_and_log(tmp_path):
