@@ -32,6 +32,7 @@ import zenoh
 
 from actors.delivery import EpisodeDelivery
 from common.envs import EnvSpec, env_spec, make_env, set_grasp_start_prob
+from common.log import Prefixed, get_logger
 from common.messages import (
     MAX_ACTOR_ID,
     Control,
@@ -52,6 +53,7 @@ from common.schedule import ScheduleFollower, keys_used
 from common.transport import via_shared_memory
 from common.validation import actor_ident, check_weights
 
+LOG = get_logger("actor")
 AUTO_ACTOR_ID_MIN = 1024  # derived ids: [1024, MAX_ACTOR_ID]; 0..1023 are left to explicit ids (`coop train`: 0..N-1)
 LEARNER_GRACE_S = 1.0  # at start, how long to wait for a learner's liveliness token before acting without weights
 ASK_WEIGHTS_EVERY_S = 0.5  # while a live learner has not answered yet (it has not published its first weights)
@@ -191,6 +193,7 @@ class ActorProcess:
         self.stop = stop
         self.actor_id, salt = self._take_id()
         self.ident = str(self.actor_id)
+        self.log = Prefixed(LOG, f"[actor {self.ident}] ")
         opts = self.env_cfg.env_options()
         phases = self.run_cfg.phases()  # --schedule (common.schedule): followed by the weights' env_steps
         if self.cfg.grasp_start_prob > 0.0 or "grasp_start_prob" in keys_used(phases):
@@ -209,11 +212,11 @@ class ActorProcess:
             "grasp_start_prob": self.cfg.grasp_start_prob,
         })
         if self.cfg.exploration_pairs():
-            self._say(f"exploration: noise_eps {self.exploration[0]}, random_eps {self.exploration[1]} (by actor id)")
+            self.log.info(f"exploration: noise_eps {self.exploration[0]}, random_eps {self.exploration[1]} (by actor id)")
         self.rejections = Rejections(f"actor {self.ident}")  # weights, replay stats, control messages turned away
         self.weights = WeightsSlot(
             self.spec.obs_dim + self.spec.goal_dim, self.spec.act_dim, self.rejections, spec=self.spec,
-            log=self._say,
+            log=self.log.info,
         )
         self.policy: NumpyPolicy | None = None
         self._policy_weights: Weights | None = None  # the Weights `policy` was built from
@@ -224,7 +227,7 @@ class ActorProcess:
         # Held, unacknowledged and resent episodes, acks and the replay server's flow control (actors/delivery.py).
         self.delivery = EpisodeDelivery(session, run_id, self.actor_id, self.cfg.max_held_episodes,
                                         self.cfg.ack_timeout_s, self.run_cfg.start_timeout_s, self.rejections, stop,
-                                        self._say)
+                                        self.log.info)
         self._stats_pub = session.declare_publisher(key_stats(run_id, "actor", self.ident))
         rej = self.rejections
         self._subs = [
@@ -251,8 +254,9 @@ class ActorProcess:
                 except MessageError:
                     pass  # a token that is no actor's holds no id
         actor_id = derived_actor_id(zid, taken)
-        self._say(f"id {actor_id} derived from Zenoh session {zid} ({len(taken)} other actor(s) "
-                  "alive in the run); pass --actor-id to choose one", ident=actor_id)
+        Prefixed(LOG, f"[actor {actor_id}] ").info(
+            f"id {actor_id} derived from Zenoh session {zid} ({len(taken)} other actor(s) alive in the run); pass "
+            "--actor-id to choose one")
         return actor_id, session_salt(zid)
 
     def _on_learner_alive(self, sample: zenoh.Sample) -> None:
@@ -293,13 +297,13 @@ class ActorProcess:
         w = self.weights.latest
         if w is not None:
             held = self.weights.held_at
-            self._say(f"holding weights version {w.policy_version} of learner incarnation "
+            self.log.info(f"holding weights version {w.policy_version} of learner incarnation "
                       f"{w.incarnation}, {held - self._t_start:.2f} s after start (waited {max(0.0, held - t0):.2f} s "
                       "for them)")
         elif not self.stop.is_set():
             why = ("no learner alive" if not self._learner_alive.is_set()
                    else f"no weights from the learner within {self.cfg.weights_wait_s:g} s (--weights-wait-s)")
-            self._say(f"{why}: acting at random until its first broadcast")
+            self.log.info(f"{why}: acting at random until its first broadcast")
         return w is not None
 
     # ------------------------------------------------------------------ callbacks
@@ -330,7 +334,7 @@ class ActorProcess:
         if "grasp_start_prob" in keys_used(self.schedule.phases):
             for env in self.envs:
                 set_grasp_start_prob(env, eff["grasp_start_prob"])
-        self._say(f"schedule: phase {phase} (from {at} env steps) at the run's {w.env_steps} env steps"
+        self.log.info(f"schedule: phase {phase} (from {at} env steps) at the run's {w.env_steps} env steps"
                   + (f": {change}" if change else ": no actor setting changes"))
         return change
 
@@ -403,14 +407,6 @@ class ActorProcess:
         if time.monotonic() >= self._next_stats:
             self.publish_stats()
             self._next_stats = time.monotonic() + self.cfg.stats_every_s
-
-    def _say(self, line: str, ident: int | str | None = None) -> None:
-        """Print one line prefixed with the actor's id (`ident` before it is known); a broken stdout (the launcher
-        died and took the pipe) is not an error."""
-        try:
-            print(f"[actor {self.ident if ident is None else ident}] {line}", flush=True)
-        except (OSError, ValueError):
-            pass  # stdout went away with the launcher
 
     def publish_stats(self) -> None:
         elapsed = max(1e-9, time.monotonic() - self._started)

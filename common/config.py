@@ -329,7 +329,7 @@ class ReplayConfig:
         100.0,
         "Allowed drift from the target ratio, in inserted transitions' worth of samples: how far the learner may "
         "train ahead of the data (a burst of updates on the first episodes) or the actors run ahead of the learner "
-        "(episodes from older weights). 500 until 2026-12-17 (docs/performance.md: FetchReach to 95 percent).",
+        "(episodes from older weights); docs/performance.md says why 100.",
     )
     batches_per_reply: int = _f(2, "Batches served per learner request.")
     max_batch_size: int = _f(

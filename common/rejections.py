@@ -12,12 +12,12 @@ into Zenoh's callback thread or ends a thread: a `MessageError` is counted under
 
 from __future__ import annotations
 
-import sys
 import threading
 import traceback
 from collections.abc import Callable
 from typing import Any
 
+from common.log import get_logger
 from common.messages import MessageError
 
 
@@ -26,7 +26,7 @@ class Rejections:
 
     def __init__(self, who: str, log: Callable[[str], None] | None = None) -> None:
         self.who = who
-        self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._log = log or get_logger("rejections").warning
         self._lock = threading.Lock()
         self._counts: dict[str, int] = {}
         self.last = ""  # the text of the latest rejection

@@ -14,6 +14,7 @@ from common.threads import one_blas_thread
 one_blas_thread()  # before anything imports numpy (common/threads.py says why)
 
 from common.config import ConfigError, add_config_args, load_toml, resolve  # noqa: E402
+from common.log import LEVELS, set_level  # noqa: E402
 from common.transport import install_stop_handlers  # noqa: E402
 
 COMPONENT_SECTIONS = {
@@ -39,11 +40,25 @@ def build_parser() -> argparse.ArgumentParser:
     for name, sections in COMPONENT_SECTIONS.items():
         p = sub.add_parser(name, help=HELP[name], description=HELP[name])
         p.add_argument("--config", help="TOML file with any of the flags below (flags override it).")
+        add_log_level(p)
         if name == "learner":
             p.add_argument("--with-replay", action="store_true", help="Host the replay server in this process.")
         add_config_args(p, sections)
     _add_tool_parsers(sub)
     return parser
+
+
+def add_log_level(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-level", choices=LEVELS, default=None,
+                   help="Lines shown: debug, info (the default, or $COOP_LOG_LEVEL), warning, error; `coop train` "
+                        "hands it to its children.")
+
+
+def _apply_log_level(args: argparse.Namespace) -> None:
+    level = getattr(args, "log_level", None)
+    level = getattr(level, "value", level)  # a tool's flags wrap their defaults (coop/tool_flags.py)
+    if level:
+        set_level(level)
 
 
 def _add_tool_parsers(sub) -> None:
@@ -62,6 +77,7 @@ def _resolve(args: argparse.Namespace) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _apply_log_level(args)
     if args.command not in COMPONENT_SECTIONS:
         return int(args.func(args) or 0)
     try:

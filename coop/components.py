@@ -9,7 +9,10 @@ from pathlib import Path
 
 from common.config import to_toml
 from common.envs import env_spec, make_env, reward_fn
+from common.log import get_logger
 from common.transport import ensure_sole, open_session
+
+LOG = get_logger("coop")
 
 
 def _spec_and_reward(cfgs: dict):
@@ -34,16 +37,9 @@ def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
                             max_held_episodes=None if actor is None else actor.max_held_episodes)
     if not snapshot_enabled(rc.snapshot, cfgs["run"].total_env_steps, rc.snapshot_min_env_steps):
         return service, None
-    snap = Snapshotter(service, replay_snapshot_path(run_dir), rc.snapshot_every_s, log=_say)
+    snap = Snapshotter(service, replay_snapshot_path(run_dir), rc.snapshot_every_s, log=LOG.info)
     snap.restore()
     return service, snap.start()
-
-
-def _say(line: str) -> None:
-    try:
-        print(line, flush=True)
-    except (OSError, ValueError):
-        pass  # stdout went away with the launcher
 
 
 def _run_dir(cfgs: dict, run_id: str) -> Path:
@@ -62,7 +58,7 @@ def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
             server = ReplayServer(session, run_id, service, cfgs["replay"].stats_every_s)
             try:
                 where = f", snapshots every {snap.every_s:g} s to {snap.path}" if snap else ", no snapshots"
-                _say(f"[replay] run_id={run_id} serving (capacity {service.buffer.max_episodes * spec.horizon} "
+                LOG.info(f"[replay] run_id={run_id} serving (capacity {service.buffer.max_episodes * spec.horizon} "
                      f"transitions{where})")
                 server.run(external_stop=stop)
             finally:
@@ -88,7 +84,7 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
         # and reports the EnvSpec, so the learner builds no environment on its start-up path (learner/eval_worker.py).
         from learner.eval_worker import start_eval_worker
 
-        worker = start_eval_worker(cfgs["env"].env, cfgs["env"].env_options(), cfgs["run"].eval_episodes, _say)
+        worker = start_eval_worker(cfgs["env"].env, cfgs["env"].env_options(), cfgs["run"].eval_episodes, LOG.info)
     from learner.batch_source import InProcessBatchSource, ZenohBatchSource
     from learner.eval_worker import EvalWorkerError
     from learner.learner import Learner
@@ -97,7 +93,7 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
         try:
             spec = worker.spec()
         except EvalWorkerError as e:
-            _say(f"[learner] {e}: evaluating in a thread")
+            LOG.info(f"[learner] {e}: evaluating in a thread")
             worker.close(timeout=5.0)
             worker = None
     if spec is None:
@@ -137,7 +133,7 @@ def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, w
         try:
             launched = cfgs["run"].launch_time
             ready = f" ready_s={time.time() - launched:.2f}" if launched > 0 else ""  # start-up, from the launch
-            _say(f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir} "
+            LOG.info(f"[learner] run_id={run_id} device={learner.device} precision={learner.precision} run_dir={run_dir} "
                  f"incarnation={learner.incarnation}{ready}")
             learner.run()
         finally:

@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from common.log import get_logger
 from common.threads import one_blas_thread
 from common.transport import free_tcp_port, load_zenoh_file
 from common.trust import hub_config, new_passwords, role_config, to_json5, users_file_text, write_private
@@ -42,6 +43,8 @@ from coop.components import write_run_config
 from coop.lifeline import Lifeline
 from coop.progress import OutputFollower, ProgressView, make_view
 from coop.supervisor import RestartPolicy, RestartRecord, describe_exit, has_checkpoint, learner_finished, metrics_size
+
+LOG = get_logger("coop")
 
 GRACE_S = 15.0
 
@@ -202,7 +205,7 @@ def train(cfgs: dict, stop: threading.Event) -> int:
     n_actors = 1 if run.two_process else run.actors
     mode = "two-process" if run.two_process else f"{n_actors} actor(s)"
     trust = "open (no credentials)" if run.open_run else "per-run credentials"
-    _say(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub} {trust}")
+    LOG.info(f"[coop] run_id={run_id} run_dir={run_dir} env={cfgs['env'].env} mode={mode} hub={hub} {trust}")
     (run_dir / "endpoint.txt").write_text(hub + "\n")  # after the zenoh files: whoever sees it can join
 
     view = make_view(metrics=run_dir / "metrics.csv", total_env_steps=run.total_env_steps)
@@ -228,16 +231,8 @@ def train(cfgs: dict, stop: threading.Event) -> int:
         view.close()
         lifeline.close()
     if rc == 0:
-        _say(f"[coop] done: {run_dir / 'metrics.csv'}")
+        LOG.info(f"[coop] done: {run_dir / 'metrics.csv'}")
     return rc
-
-
-def _say(line: str, err: bool = False) -> None:
-    """One launcher line; a terminal that went away (SIGHUP) is no reason to fail."""
-    try:
-        print(line, file=sys.stderr if err else sys.stdout, flush=True)
-    except (OSError, ValueError):
-        pass
 
 
 class _Supervisor:
@@ -287,14 +282,14 @@ class _Supervisor:
         """Until the learner exits 0 (the run is over), the launcher is stopped, or a component cannot go on."""
         while True:
             if self.stop.is_set():
-                _say("[coop] interrupted: stopping all components")
+                LOG.info("[coop] interrupted: stopping all components")
                 return 130
             learner = self.children["learner"]
             lrc = None if "learner" in self._pending else learner.poll()
             if lrc == 0:
                 return 0
             if lrc is not None and not self._died("learner", lrc):
-                _say(f"[coop] learner exited with {lrc}", err=True)
+                LOG.warning(f"[coop] learner exited with {lrc}")
                 return lrc
             for name, c in list(self.children.items()):
                 if name == "learner" or name in self._pending or name in self._lost or name in self._done:
@@ -313,9 +308,9 @@ class _Supervisor:
                 left = [n for n, x in self.children.items() if n.startswith("actor") and n not in self._lost
                         and (x.poll() is None or n in self._pending)]
                 if not left:
-                    _say("[coop] no actor left: stopping", err=True)
+                    LOG.warning("[coop] no actor left: stopping")
                     return 1
-                _say(f"[coop] continuing with {len(left)} actor(s)", err=True)
+                LOG.warning(f"[coop] continuing with {len(left)} actor(s)")
             now = time.monotonic()
             for name, (when, rc) in list(self._pending.items()):
                 if now >= when:
@@ -327,19 +322,19 @@ class _Supervisor:
         """Report a dead component; True when a restart is scheduled."""
         c = self.children[name]
         if not self.run.restart:
-            _say(f"[coop] {name} exited with {rc}:\n{c.tail()}", err=True)
+            LOG.warning(f"[coop] {name} exited with {rc}:\n{c.tail()}")
             return False
         now = time.monotonic()
         delay = self.policy.delay(self._restart_times.get(name, []), now)
         if delay is None:
-            _say(f"[coop] {name} {describe_exit(rc)}: restarted {self.policy.max_restarts} times within "
-                 f"{self.policy.window_s:g} s already, giving up on it:\n{c.tail()}", err=True)
+            LOG.warning(f"[coop] {name} {describe_exit(rc)}: restarted {self.policy.max_restarts} times within "
+                 f"{self.policy.window_s:g} s already, giving up on it:\n{c.tail()}")
             self.record.note_event(name, rc, "gave up")
             self.record.save()
             return False
         how = {"replay": " from its snapshot", "learner": " from its checkpoint"}.get(name, "")
         when = "now" if delay == 0 else f"in {delay:g} s"
-        _say(f"[coop] {name} {describe_exit(rc)}; restarting it{how} {when}:\n{c.tail(5)}", err=True)
+        LOG.warning(f"[coop] {name} {describe_exit(rc)}; restarting it{how} {when}:\n{c.tail(5)}")
         self._pending[name] = (now + delay, rc)
         return True
 
@@ -350,7 +345,7 @@ class _Supervisor:
         self.record.save()
         child = self._start(name, restart=True)
         n = self.record.by_component.get(name, 0)
-        _say(f"[coop] restart {total}: {name} {how} (pid {child.proc.pid}; its restart {n} in this run)")
+        LOG.info(f"[coop] restart {total}: {name} {how} (pid {child.proc.pid}; its restart {n} in this run)")
 
     def close(self) -> None:
         for f in self._followers:

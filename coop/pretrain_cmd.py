@@ -19,6 +19,10 @@ import json
 import math
 import time
 
+from common.log import get_logger
+
+LOG = get_logger("pretrain")
+
 HELP = "Collect single-arm data and fit the synergy reward's single-arm forward models f_A, f_B."
 
 
@@ -62,7 +66,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def _say(msg: str) -> None:
-    print(f"[pretrain] {msg}", flush=True)
+    LOG.info(f"[pretrain] {msg}")
 
 
 CHUNK_EPISODES = 10  # at most this many episodes per worker call: a progress line every ~15 s of simulation

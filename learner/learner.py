@@ -34,6 +34,7 @@ import zenoh
 
 from common.envs import EnvSpec
 from common.evaluation import EvalResult
+from common.log import get_logger
 from common.messages import Control, ReplayStatus, Stats, Weights, key_alive, key_control, key_stats, new_incarnation
 from common.normalizer import Normalizer, normalize
 from common.policy_lag import LagSummary
@@ -53,6 +54,7 @@ from learner.synergy import reward_range as synergy_reward_range
 from learner.tallies import LossTally, SynergyTally, schedule_columns
 from learner.watches import ActorsAlive, ReplayTimeout, ReplayWatch
 
+LOG = get_logger("learner")
 WARN_AFTER_BATCHES = 200  # batches without the normaliser rows or n-step discounts asked for before the learner says so
 
 
@@ -105,7 +107,7 @@ class Learner:
         self.agent = DDPG(
             spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_action, self.cfg, self.device, reward_range=reward_range
         )
-        self._say_setup()
+        self._log_setup()
         # What LearnerConfig.precision resolved to on this machine ("auto" -> bf16 or fp32).
         self.precision = "bf16" if self.agent.compute_dtype == torch.bfloat16 else "fp32"
         self.o_norm = Normalizer(spec.obs_dim, self.cfg.norm_eps, self.cfg.clip_range)
@@ -151,25 +153,25 @@ class Learner:
         self._stats_pub = session.declare_publisher(key_stats(run_id, "learner"))
         self._token = session.liveliness().declare_token(key_alive(run_id, "learner"))
         self.actors = ActorsAlive(session, run_id, self.rejections)
-        self.replay = (ReplayWatch(session, run_id, self.cfg.replay_wait_s, self._say)
+        self.replay = (ReplayWatch(session, run_id, self.cfg.replay_wait_s, LOG.info)
                        if replay_status_fn is None else None)
         self.evaluator = Evaluator(self.env_cfg.env, self.env_cfg.env_options(), self.run_cfg.eval_episodes,
-                                   self.run_cfg.seed + 10_000, in_child=self.run_cfg.eval_process, say=self._say,
+                                   self.run_cfg.seed + 10_000, in_child=self.run_cfg.eval_process, say=LOG.info,
                                    worker=eval_worker)
         self.metrics = MetricsWriter(self.run_dir)
 
-    def _say_setup(self) -> None:
+    def _log_setup(self) -> None:
         c = self.cfg
         if self.synergy is not None:
             lo, hi = self.agent.clip_return
-            self._say(
+            LOG.info(
                 f"[learner] synergy: {c.synergy_reward} reward from {c.synergy}, lambda {c.synergy_weight}, normalise "
                 f"{c.synergy_normalize}, clip {c.synergy_clip}, analytic gradient {c.synergy_gradient}; TD target "
                 f"clipped to [{lo:.4g}, {hi:.4g}]"
                 + (f"; lambda annealed to 0 from {c.synergy_anneal_start} env steps over {c.synergy_anneal_steps}"
                    if c.synergy_anneal_steps else ""))
         if c.twin_critics:
-            self._say("[learner] twin critics (clipped double Q): the TD target takes the smaller of two target critics")
+            LOG.info("[learner] twin critics (clipped double Q): the TD target takes the smaller of two target critics")
 
     def _check_source(self) -> None:
         """The batch source must ask for what this learner trains on (normaliser rows, n-step returns)."""
@@ -211,7 +213,7 @@ class Learner:
         phase, _, change, at = got
         lr = self.schedule.effective()
         self.agent.set_learning_rates(lr["lr_actor"], lr["lr_critic"])
-        self._say(f"[learner] schedule: phase {phase} (from {at} env steps) at {self.env_steps} env steps"
+        LOG.info(f"[learner] schedule: phase {phase} (from {at} env steps) at {self.env_steps} env steps"
                   + (f": {change}" if change else ": no learner setting changes"))
         return change
 
@@ -251,7 +253,7 @@ class Learner:
         elif not self._norm_rows_seen:
             self._batches_without_rows += 1
             if self._batches_without_rows == WARN_AFTER_BATCHES:
-                self._say(f"[learner] warning: normalizer_source 'episodes' but no batch reply in {WARN_AFTER_BATCHES} "
+                LOG.info(f"[learner] warning: normalizer_source 'episodes' but no batch reply in {WARN_AFTER_BATCHES} "
                           "updates carried normaliser rows: is the replay server older than this learner? The "
                           "normaliser learns nothing until rows come")
 
@@ -262,7 +264,7 @@ class Learner:
         if self.cfg.n_step > 1:
             self._one_step_batches += 1
             if self._one_step_batches == WARN_AFTER_BATCHES:
-                self._say(f"[learner] warning: n_step {self.cfg.n_step} but {WARN_AFTER_BATCHES} batches came as "
+                LOG.info(f"[learner] warning: n_step {self.cfg.n_step} but {WARN_AFTER_BATCHES} batches came as "
                           "one-step transitions (no discounts): is the replay server older than this learner? They "
                           "are trained as one-step transitions")
         return None
@@ -332,14 +334,6 @@ class Learner:
             return "", 0.0
         return self.replay.waiting_for(time.monotonic() if now is None else now)
 
-    @staticmethod
-    def _say(line: str) -> None:
-        """Print one line; a broken stdout (the launcher died and took the pipe) is not an error."""
-        try:
-            print(line, flush=True)
-        except (OSError, ValueError):
-            pass
-
     def run(self) -> None:
         flush_denormals()  # the flag is per thread: set it in the thread that trains
         run = self.run_cfg
@@ -368,7 +362,7 @@ class Learner:
                     next_eval = (self.env_steps // run.eval_every + 1) * run.eval_every
                 self._drain_evaluations()
                 if 0.0 < run.stop_at_success <= self.last_eval_success:  # nan (no evaluation yet) compares False
-                    self._say(f"[learner] evaluation success {self.last_eval_success:.2f} >= --stop-at-success "
+                    LOG.info(f"[learner] evaluation success {self.last_eval_success:.2f} >= --stop-at-success "
                               f"{run.stop_at_success:g} at {self.env_steps} env steps: finishing")
                     break
                 if now >= next_log:
@@ -380,7 +374,7 @@ class Learner:
                 if self.env_steps >= run.total_env_steps:
                     break
         except ReplayTimeout as e:
-            self._say(f"[learner] {e}: checkpointing and exiting")
+            LOG.info(f"[learner] {e}: checkpointing and exiting")
             try:
                 self._row(self.env_steps, self.policy_version, None)
             finally:
@@ -468,7 +462,7 @@ class Learner:
         fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
         keys = ("wall_time_s", "env_steps", "updates", "policy_version", "eval_success", "train_success", "critic_loss",
                 "env_steps_per_s", "updates_per_s", "actors_alive", "restarts", "final")
-        self._say(f"[learner] total_env_steps={self.run_cfg.total_env_steps} " + " ".join(f"{k}={fmt(row[k])}" for k in keys))
+        LOG.info(f"[learner] total_env_steps={self.run_cfg.total_env_steps} " + " ".join(f"{k}={fmt(row[k])}" for k in keys))
 
     def _publish_stats(self) -> None:
         values = {
@@ -531,11 +525,11 @@ class Learner:
 
     def _load(self) -> None:
         """Resume from checkpoints/latest.pt or, when it is unreadable, the newest readable checkpoint beside it."""
-        state, path = self.checkpoints.load_newest(map_location=self.device, log=self._say)
-        self._say(f"[learner] resuming from {path}: updates={state['updates']} policy_version={state['policy_version']} "
+        state, path = self.checkpoints.load_newest(map_location=self.device, log=LOG.info)
+        LOG.info(f"[learner] resuming from {path}: updates={state['updates']} policy_version={state['policy_version']} "
                   f"env_steps={state.get('env_steps', 0)}")
         for line in self.agent.load_state_dict(state["agent"]):
-            self._say(f"[learner] resume: {line}")
+            LOG.info(f"[learner] resume: {line}")
         self.o_norm.load_state_dict(to_numpy(state["o_norm"]))
         self.g_norm.load_state_dict(to_numpy(state["g_norm"]))
         self.updates = int(state["updates"])
@@ -544,7 +538,7 @@ class Learner:
             if state.get("synergy"):
                 self.synergy.load_state_dict(state["synergy"])
             else:
-                self._say(f"[learner] resume: {path} has no synergy state; f_joint and the r_int scale start fresh")
+                LOG.info(f"[learner] resume: {path} has no synergy state; f_joint and the r_int scale start fresh")
         restore_rng(state.get("rng"))
         sampler = (state.get("rng") or {}).get("sampler")
         if sampler is not None:
