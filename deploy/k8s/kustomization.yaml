@@ -1,6 +1,7 @@
 # coop-rl on Kubernetes: a router (Deployment + Service coop-router:7447), the replay server, the learner and the
 # actors (Deployments), the recipe (ConfigMap coop-recipe), the run id (ConfigMap coop-run) and the run directory
-# (PersistentVolumeClaims).
+# (PersistentVolumeClaims), and NetworkPolicies (networkpolicy.yaml: only the router accepts connections, only from the
+# run's pods; the others reach only the router and DNS).
 #
 #   kubectl apply -k deploy/k8s                        # `kubectl kustomize deploy/k8s` shows what it applies
 #   kubectl scale deployment/coop-actor --replicas=16   # the actor count
@@ -22,6 +23,7 @@ resources:
   - replay.yaml
   - learner.yaml
   - actor.yaml
+  - networkpolicy.yaml
 # images:
 #   - name: coop-rl
 #     newName: registry.example.com/coop-rl
