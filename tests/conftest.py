@@ -19,6 +19,18 @@ def wait_until(cond: Callable[[], bool], timeout: float = 10.0, interval: float 
     raise AssertionError(f"timed out after {timeout}s waiting for {what}")
 
 
+def holds_for(cond: Callable[[], bool], duration: float = 1.0, interval: float = 0.02, what: str = "condition") -> None:
+    """Poll `cond` for `duration` seconds and fail the moment it is false: that something does NOT happen (a refused
+    message never arrives) is shown over a window in which it would have happened, not by one look."""
+    deadline = time.monotonic() + duration
+    while True:
+        if not cond():
+            raise AssertionError(f"{what} stopped holding")
+        if time.monotonic() >= deadline:
+            return
+        time.sleep(interval)
+
+
 def sparse_reward(threshold: float = 0.05):
     """Fetch's reward: -1 unless the goals are within `threshold` (vectorised)."""
 

@@ -28,7 +28,9 @@ def test_three_terminals(tmp_path):
             outs[name] = p.communicate(timeout=300)[0]
             assert p.returncode == 0, f"{name} exited {p.returncode}:\n{outs[name][-3000:]}"
         last = final_row(run_dir)
-        assert last["env_steps"] >= 1500 and last["updates"] > 0 and last["actors_alive"] >= 0
+        assert last["env_steps"] >= 1500 and last["updates"] > 0
+        # the final row is written before the learner's stop message: the one actor is still alive and counted
+        assert last["actors_alive"] == 1
         assert processes_mentioning(str(run_dir)) == []
     finally:
         for p in procs.values():

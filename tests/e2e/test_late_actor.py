@@ -64,7 +64,9 @@ def test_a_late_actor_holds_current_weights_before_its_first_episode(tmp_path):
             assert version >= 3  # current weights, not the random start or version 1
             wait_until(lambda: ident in first_episode, timeout=120, interval=0.1, what="the late actor's first episode")
             assert first_episode[ident] >= version  # its first episode acted with them (or newer)
-            assert first_episode[0] >= 0 and ident != 0
+            # actor 0's first episode came before the learner could train (it needs actor 0's episodes to): it acted
+            # with older weights than the late actor's first episode, which is what makes "current" mean something
+            assert ident != 0 and first_episode[0] < version
             print(f"late actor {ident}: holding weights v{version} {float(after_start):.2f} s after ActorProcess start "
                   f"(of which {float(waited):.2f} s waiting for them, the rest its environments and id), {t_held:.2f} s "
                   "after its process was started (interpreter, imports, environments, session)")

@@ -71,7 +71,10 @@ def test_learner_with_synergy_trains_logs_and_resumes(tmp_path, source):
             assert set(SYNERGY_COLUMNS) <= set(next(csv.reader(fh)))
         row = read_metrics(run_dir / "metrics.csv")[-1]
         assert all(row[c] is not None for c in SYNERGY_COLUMNS), row
-        assert row["synergy_reward_mean"] > 0 and row["synergy_reward_std"] >= 0 and row["f_joint_loss"] >= 0
+        # 6 batches of 32 different transitions: the rewards vary (a constant reward is a broken synergy term) and the
+        # joint model, fresh from its initialisation, has a positive, finite error
+        assert row["synergy_reward_mean"] > 0 and row["synergy_reward_std"] > 0
+        assert 0 < row["f_joint_loss"] < float("inf")
         assert any(p.name.startswith("events") for p in (run_dir / "tb").iterdir())
         ck = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)
         assert ck["synergy"]["reward"] == "joint" and "f_joint" in ck["synergy"] and "opt" in ck["synergy"]

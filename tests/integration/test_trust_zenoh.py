@@ -44,7 +44,7 @@ from common.trust import (
 )
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
-from tests.conftest import make_episodes, sparse_reward, wait_until
+from tests.conftest import holds_for, make_episodes, sparse_reward, wait_until
 from tests.unit.test_messages import _weights
 
 RUN = "trust"
@@ -96,8 +96,12 @@ def _deliver_and_listen(run: Run, outsider) -> None:
     which must get through (so the outsider's absence of effect is not a dead network)."""
     got: list[str] = []
     subs = [outsider.declare_subscriber(k, lambda s: got.append(str(s.key_expr))) for k in (key_weights(RUN), key_stats(RUN, "replay"))]
-    outsider.put(key_episodes(RUN), make_episodes(2, run.spec.horizon).encode())
-    outsider.put(key_control(RUN), Control("stop", "outsider").encode())
+
+    def outsider_tries() -> None:
+        outsider.put(key_episodes(RUN), make_episodes(2, run.spec.horizon).encode())
+        outsider.put(key_control(RUN), Control("stop", "outsider").encode())
+
+    outsider_tries()
     learner, actor = run.session("learner"), run.session("actor")
     actor_got: list[int] = []
     actor.declare_subscriber(key_weights(RUN), lambda s: actor_got.append(1))
@@ -111,10 +115,18 @@ def _deliver_and_listen(run: Run, outsider) -> None:
         return bool(actor_got)
 
     wait_until(weights_reach_actor, interval=0.1, what="the learner's weights at the actor")
-    wait_until(lambda: run.svc.rejected == 0 and run.server.stop_event.is_set() is False, what="nothing else")
-    assert run.svc.buffer.episodes_inserted == 1  # the actor's, not the outsider's two
-    assert not run.server.stop_event.is_set()
-    assert got == []  # neither weights nor stats reached the outsider
+    # The run's own traffic flows now; the outsider tries again, and for a window in which its messages would have
+    # arrived (the actor's took well under it) and the replay server's stats (every 0.2 s) would have reached it, the
+    # replay server holds only the actor's episode, nothing was even rejected (refused at the link, not at decode), no
+    # stop, and the outsider heard neither weights (the learner's go on) nor stats.
+    outsider_tries()
+
+    def nothing_else() -> bool:
+        learner.put(key_weights(RUN), _weights(obs_dim=4, goal_dim=3).encode())
+        return (run.svc.buffer.episodes_inserted == 1 and run.svc.rejected == 0 and not run.server.stop_event.is_set()
+                and got == [])
+
+    holds_for(nothing_else, duration=1.5, interval=0.1, what="nothing from or to the outsider")
     for s in subs:
         s.undeclare()
 

@@ -34,8 +34,10 @@ def test_ids_held_by_live_actors_are_skipped():
 def test_seeds_of_derived_ids_also_depend_on_the_session():
     salt_a, salt_b = session_salt("aa"), session_salt("bb")
     assert salt_a != salt_b and 0 <= salt_a < 2**64
-    # explicit ids keep their seeds (reproducible runs, `coop train`)
-    assert actor_seed_words(3, 1) == [3, 1] and first_reset_seed(3, 1) == 3 * 1_000_003 + 1000
+    # explicit ids keep their seeds (reproducible runs, `coop train`): the literals, worked out by hand, are the first reset
+    # seeds (seed 3: 3,000,009; each explicit actor 1000 further on), not the formula again
+    assert actor_seed_words(3, 1) == [3, 1] and first_reset_seed(3, 1) == 3_001_009
+    assert first_reset_seed(0, 0) == 0 and first_reset_seed(3, 0) == 3_000_009 and first_reset_seed(2, 7) == 2_007_006
     # the same derived id taken again later by another session: other exploration noise, other resets
     a = np.random.default_rng(actor_seed_words(3, 5000, 0, salt_a)).standard_normal(4)
     b = np.random.default_rng(actor_seed_words(3, 5000, 0, salt_b)).standard_normal(4)
