@@ -56,12 +56,20 @@ def _check_policy_lag(header: list[str], rows: list[dict]) -> None:
     assert sum(r["policy_lag_mean"] for r in lagged) / len(lagged) < 50, lagged
 
 
+# The default suite keeps one run that learns FetchReach to its threshold (two-process) and the early stop at a
+# success threshold; the other full 5,000-step learning runs are marked `slow` (`python -m pytest -m slow`; .ci/run
+# runs them with COOP_CI_SLOW=1; this file's seven runs take about 12 minutes together on 2 cores): each also checks a
+# feature whose mechanism has its own fast tests (exploration by actor, the normaliser's rows, the parallel update,
+# n-step returns).
 # Two actors keep 2 envs each: 4 environments in all, like the one-actor default (2 x 4 = 8 environments learns FetchReach
 # more slowly over 5,000 steps, docs/performance.md finding 13).
 @pytest.mark.parametrize(
     "mode",
-    [["--two-process"], ["--actors", "2", "--envs-per-actor", "2", "--exploration-by-actor", "0.2:0.3,0.1:0.2"]],
-    ids=["two-process", "two-actors"],
+    [
+        pytest.param(["--two-process"], id="two-process"),
+        pytest.param(["--actors", "2", "--envs-per-actor", "2", "--exploration-by-actor", "0.2:0.3,0.1:0.2"],
+                     id="two-actors", marks=pytest.mark.slow),
+    ],
 )
 def test_train_fetch_reach_learns(tmp_path, mode):
     run_dir = tmp_path / "run"
@@ -123,6 +131,7 @@ def test_a_schedule_changes_the_actors_and_the_learners_settings_at_its_env_step
     assert final_row(run_dir)["env_steps"] >= 3000 and processes_mentioning(str(run_dir)) == []
 
 
+@pytest.mark.slow
 def test_the_normaliser_following_new_episodes_learns_and_counts_each_transition_once(tmp_path):
     """`--normalizer-source episodes` through the whole deployment (a replay server process, actors, the learner's
     Zenoh batch source): FetchReach is learned, and the checkpointed normaliser has taken in at most the run's
@@ -142,6 +151,7 @@ def test_the_normaliser_following_new_episodes_learns_and_counts_each_transition
     assert state["g_norm"]["count"] == count
 
 
+@pytest.mark.slow
 def test_the_parallel_update_learns_through_the_whole_deployment(tmp_path):
     """`--parallel-update` (the actor's and the critic's steps in two threads) in a real `coop train`: FetchReach is
     learned and the run directory is the contracted one; the config records the choice."""
@@ -156,6 +166,7 @@ def test_the_parallel_update_learns_through_the_whole_deployment(tmp_path):
     assert tomllib.loads((run_dir / "config.toml").read_text())["learner"]["parallel_update"] is True
 
 
+@pytest.mark.slow
 def test_n_step_returns_learn_through_the_whole_deployment(tmp_path):
     """`--n-step 3`: the learner asks the replay server process for 3-step returns over Zenoh and learns FetchReach."""
     run_dir = tmp_path / "run"
