@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -79,6 +80,19 @@ def offscreen_gl() -> None:
         return
     if os.environ.get("COOP_REQUIRE_GL") == "1":
         pytest.fail(f"COOP_REQUIRE_GL=1 but {problem}")
+    pytest.skip(problem)
+
+
+def require_tool(tool: str, switch: str, why: str) -> str:
+    """The path of the command-line `tool` a test needs. Where it is missing the test is skipped with `why`, or, with
+    the environment variable `switch` set to 1 (.ci/run sets it for each tool it installs), fails, so CI never hides a
+    skipped test: COOP_REQUIRE_OPENSSL, COOP_REQUIRE_SYSTEMD_ANALYZE, COOP_REQUIRE_KUBECTL, like COOP_REQUIRE_GL."""
+    path = shutil.which(tool)
+    if path is not None:
+        return path
+    problem = f"{tool} is not installed ({why})"
+    if os.environ.get(switch) == "1":
+        pytest.fail(f"{switch}=1 but {problem}")
     pytest.skip(problem)
 
 

@@ -8,7 +8,6 @@ The hub (the replay server's session, in router mode, as `coop train` runs it) a
 from __future__ import annotations
 
 import contextlib
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -44,7 +43,7 @@ from common.trust import (
 )
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
-from tests.conftest import holds_for, make_episodes, sparse_reward, wait_until
+from tests.conftest import holds_for, make_episodes, require_tool, sparse_reward, wait_until
 from tests.unit.test_messages import _weights
 
 RUN = "trust"
@@ -189,8 +188,8 @@ def test_an_actors_credentials_cannot_publish_weights_or_control_or_sample(tmp_p
         token.undeclare()
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test CA")
 def test_mutual_tls_admits_only_certificates_of_the_runs_ca(tmp_path, tiny_spec):
+    require_tool("openssl", "COOP_REQUIRE_OPENSSL", "deploy/make_test_ca.sh makes the test CA with it")
     subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "certs")], check=True, capture_output=True)
     subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "other"), "actor"], check=True, capture_output=True)
     with Run(tmp_path, tiny_spec, tls=True) as run:
@@ -217,10 +216,10 @@ def test_mutual_tls_admits_only_certificates_of_the_runs_ca(tmp_path, tiny_spec)
         assert not run.server.stop_event.is_set() and np.isfinite(run.svc.samples)
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test CA")
 def test_deploy_configs_a_router_between_every_role(tmp_path, tiny_spec):
     """deploy/zenoh/*.json5 as shipped (only certificate paths and the port changed): a `coop router` with the access
     control of every run, and replay, learner, actor as its TLS clients."""
+    require_tool("openssl", "COOP_REQUIRE_OPENSSL", "deploy/make_test_ca.sh makes the test CA with it")
     from learner.batch_source import ZenohBatchSource
 
     subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "certs")], check=True, capture_output=True)

@@ -20,6 +20,7 @@ import yaml
 from common.compat import tomllib
 from common.config import load_toml, resolve
 from coop.cli import COMPONENT_SECTIONS, build_parser
+from tests.conftest import require_tool
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -437,8 +438,21 @@ def test_k8s_gpu_and_tls_components():
         assert {m["mountPath"] for m in c["volumeMounts"]} == {f"{IMAGE_ROOT}/deploy/certs"}
 
 
-@pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl is not installed (it renders the kustomization offline)")
+def test_a_missing_tool_skips_and_under_its_switch_fails(monkeypatch, tmp_path):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no tool at all
+    monkeypatch.delenv("COOP_REQUIRE_KUBECTL", raising=False)
+    with pytest.raises(pytest.skip.Exception, match="kubectl is not installed"):
+        require_tool("kubectl", "COOP_REQUIRE_KUBECTL", "why")
+    monkeypatch.setenv("COOP_REQUIRE_KUBECTL", "1")
+    with pytest.raises(pytest.fail.Exception, match="COOP_REQUIRE_KUBECTL=1 but kubectl is not installed"):
+        require_tool("kubectl", "COOP_REQUIRE_KUBECTL", "why")
+    (tmp_path / "kubectl").write_text("#!/bin/sh\n")
+    (tmp_path / "kubectl").chmod(0o755)
+    assert require_tool("kubectl", "COOP_REQUIRE_KUBECTL", "why") == str(tmp_path / "kubectl")
+
+
 def test_kustomize_renders_the_base_and_its_components(tmp_path):
+    require_tool("kubectl", "COOP_REQUIRE_KUBECTL", "it renders the kustomization offline")
     base = subprocess.run(["kubectl", "kustomize", str(DEPLOY / "k8s")], capture_output=True, text=True, timeout=60)
     assert base.returncode == 0, base.stderr
     assert {d["kind"] for d in yaml.safe_load_all(base.stdout)} >= {"Deployment", "Service", "ConfigMap", "PersistentVolumeClaim"}
@@ -470,8 +484,9 @@ def _readme_install() -> tuple[str, str]:
     return m.group(1), m.group(2)
 
 
-# What .ci/run installs for the test suite only, not to run coop: iproute2 (`ip netns`) for tests/multihost/.
-CI_TEST_ONLY_APT = {"iproute2"}
+# What .ci/run installs for the test suite only, not to run coop: iproute2 (`ip netns`) for tests/multihost/, openssl
+# (the TLS tests' CA) and systemd (systemd-analyze verifies the units).
+CI_TEST_ONLY_APT = {"iproute2", "openssl", "systemd"}
 
 
 def _apt_packages(lines: list[str]) -> set[str]:
@@ -592,10 +607,10 @@ def test_systemd_units():
     assert dirs["coop-learner.service"] == dirs["coop-replay.service"]
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
 def test_systemd_analyze_verifies_the_units(tmp_path):
     """The units as systemd reads them, with the install paths moved under tmp_path (verify checks that ExecStart's
     program exists and is executable)."""
+    require_tool("systemd-analyze", "COOP_REQUIRE_SYSTEMD_ANALYZE", "it verifies the units")
     root = tmp_path / "opt"
     (root / "venv" / "bin").mkdir(parents=True)
     (root / "venv" / "bin" / "coop").write_text("#!/bin/sh\n")
