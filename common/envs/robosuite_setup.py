@@ -3,7 +3,8 @@ poses and the scripted motions used at reset (the Lift and TwoArmLift start adju
 several arms driven together).
 
 The functions taking a `RobosuiteGoalEnv` drive its arm through the env's own controller; they are used by
-`make_robosuite_env` and `RobosuiteGoalEnv.reset` (common/envs/robosuite.py).
+`make_robosuite_env` and `RobosuiteGoalEnv.reset` (common/envs/robosuite.py). That module imports this one, so this
+one names what it uses of the env and of its `TaskConfig` by protocol (`ScriptedEnv`, `TwoArmStart`), not by import.
 """
 
 from __future__ import annotations
@@ -12,14 +13,41 @@ import contextlib
 import copy
 import logging
 from collections.abc import Callable, Iterator, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from common.envs.quiet import quiet_robosuite_import
 
-if TYPE_CHECKING:
-    from common.envs.robosuite import RobosuiteGoalEnv, TaskConfig
+
+class ScriptedEnv(Protocol):
+    """What the start adjustments and scripted motions here use of a `common.envs.robosuite.RobosuiteGoalEnv`."""
+
+    robosuite_env: Any
+    task: str
+    n_arms: int
+    held_arms: tuple[int, ...]
+    action_space: Any
+    action_slices: Any
+    _arms: list
+    _arm_refs: list
+    _body_id: int
+    _d: Any
+    _point_sites: list[int]
+    _rs_order: np.ndarray
+
+    def step_robosuite(self, rs_action: np.ndarray) -> None: ...
+
+
+class TwoArmStart(Protocol):
+    """The TwoArmLift start of a `common.envs.robosuite.TaskConfig`, as `adjust_two_arm_start` applies it."""
+
+    @property
+    def pot_yaw_range(self) -> float: ...
+
+    @property
+    def wrist_offset(self) -> float: ...
+
 
 CONTROLLERS = ("osc_position", "osc_pose")
 ACTION_FRAMES = ("world", "base")
@@ -102,7 +130,7 @@ def goal_site_class(base: type, n_sites: int) -> type:
     return type(f"CoopGoal{base.__name__}", (base,), {"_load_model": _load_model})
 
 
-def adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
+def adjust_two_arm_start(rs_env: Any, config: TwoArmStart) -> None:
     """Apply `TaskConfig.pot_yaw_range` and `wrist_offset` (takes effect from the next reset)."""
     rs_env.placement_initializer.rotation = (np.pi - config.pot_yaw_range, np.pi + config.pot_yaw_range)
     for robot in rs_env.robots:
@@ -113,7 +141,7 @@ def adjust_two_arm_start(rs_env: Any, config: TaskConfig) -> None:
 
 
 def drive_grip_sites(
-    env: RobosuiteGoalEnv,
+    env: ScriptedEnv,
     arms: Sequence[int],
     targets: Callable[[], np.ndarray],
     tol: float,
@@ -150,7 +178,7 @@ def drive_grip_sites(
 
 
 @contextlib.contextmanager
-def _without_start_noise(env: RobosuiteGoalEnv) -> Iterator[None]:
+def _without_start_noise(env: ScriptedEnv) -> Iterator[None]:
     """Every robot's joint initialisation noise off inside the block (restored on exit)."""
     robots = list(env.robosuite_env.robots)
     noises = [robot.initialization_noise for robot in robots]
@@ -163,7 +191,7 @@ def _without_start_noise(env: RobosuiteGoalEnv) -> Iterator[None]:
             robot.initialization_noise = noise
 
 
-def _keep_start_joints(env: RobosuiteGoalEnv) -> None:
+def _keep_start_joints(env: ScriptedEnv) -> None:
     """Every arm's current joint angles become its robot's `init_qpos` (a two-arm robot keeps both arms' parts)."""
     for robot in {id(r): r for r, _ in env._arms}.values():
         qpos = np.array(robot.init_qpos, dtype=np.float64)
@@ -175,7 +203,7 @@ def _keep_start_joints(env: RobosuiteGoalEnv) -> None:
         robot.init_qpos = qpos
 
 
-def adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> None:
+def adjust_lift_start(env: ScriptedEnv, height: float, max_steps: int = 80) -> None:
     """Move the arm's start pose (robot.init_qpos) so that the grip site starts `height` above the table centre.
 
     Drives the hand there once with the env's own position controller (gripper open, no initialisation noise) and keeps
@@ -189,7 +217,7 @@ def adjust_lift_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80)
         _keep_start_joints(env)
 
 
-def nominal_handle_positions(env: RobosuiteGoalEnv) -> np.ndarray:
+def nominal_handle_positions(env: ScriptedEnv) -> np.ndarray:
     """TwoArmLift: the handle sites' positions ([2, 3], handle0 then handle1) with the pot at the centre of its
     placement range at its nominal yaw (pi), read from the simulator after a reset that places it there. Leaves the
     pot there (the next reset places it as usual)."""
@@ -206,7 +234,7 @@ def nominal_handle_positions(env: RobosuiteGoalEnv) -> np.ndarray:
     return np.array([env._d.site_xpos[s] for s in env._point_sites], dtype=np.float64)
 
 
-def adjust_handle_start(env: RobosuiteGoalEnv, height: float, max_steps: int = 80) -> np.ndarray:
+def adjust_handle_start(env: ScriptedEnv, height: float, max_steps: int = 80) -> np.ndarray:
     """TwoArmLift: move both arms' start poses (init_qpos) so that each grip site starts `height` above its own
     handle's nominal position (`nominal_handle_positions`), like `adjust_lift_start`: the hands are driven there
     together once (position controllers, grippers open, no initialisation noise) and the joint angles they end at are
@@ -236,7 +264,7 @@ def handle_grasp_point(handle, pot_centre, bar_axis, finger_axis, reach: float =
     return handle - reach * float(inner @ bar) * bar
 
 
-def grasp_points(env: RobosuiteGoalEnv) -> list[tuple[int, Callable[[], np.ndarray]]]:
+def grasp_points(env: ScriptedEnv) -> list[tuple[int, Callable[[], np.ndarray]]]:
     """(arm, point) pairs that a grasped start closes on: Lift's arm on the cube's centre; TwoArmLift's arm i on
     handle i (`handle_grasp_point`). Arms in `env.held_arms` are left out (they are not driven)."""
     d = env._d
@@ -254,7 +282,7 @@ def grasp_points(env: RobosuiteGoalEnv) -> list[tuple[int, Callable[[], np.ndarr
 
 
 def scripted_grasp(
-    env: RobosuiteGoalEnv,
+    env: ScriptedEnv,
     max_steps: int = 40,
     close_steps: int = 6,
     hover: float = 0.0,
