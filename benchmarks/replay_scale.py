@@ -17,6 +17,14 @@ pre-built `Episodes` message of real size (`envs_per_actor` episodes of the env'
 - unpaced: every actor puts as fast as its publisher lets it: the server's ceiling (and transitions per server
   CPU-second, the figure that carries over to an idle machine).
 
+Counting: after each window the benchmark waits (bounded, 60 s) until the server has finished inserting as many
+messages as the producers put, then reads its counts. It waits on a count taken after each insert returns, not on the
+server's `episode_messages`, which moves when a message arrives, before its insert ends (read then, the insert count
+misses the message still being inserted). Each row reports, per mode, the messages put (`sent`), those the server
+inserted (`counted`) and the difference (`dropped`): a figure, not a failure. The publishers are reliable and
+blocking, so on loopback none is expected to go missing; but the producers do not resend (real actors do:
+`actors/unacked.py`), so a message Zenoh does lose (a link that fails under pressure) stays lost and shows as dropped.
+
 Shared memory is off on every session: a Zenoh session with shared memory keeps a pool of its own (16 MiB, faulted in
 on first use, and the server maps every pool it reads from), so 256 sessions would hold gigabytes; and hundreds of
 actors live on other hosts, where every byte crosses the link anyway. The learner's side is the same: one client
@@ -136,11 +144,13 @@ def scale_server_child(zcfg, run_id: str, env_id: str, prefill: int, max_batch_s
     for a in (b.obs, b.achieved_goal, b.desired_goal, b.actions):
         a[b.n_episodes :] = 0.0  # fault in the slots the prefill left untouched, as a long run's full buffer
     last_insert = [0.0]
+    finished = [0]  # messages whose insert returned (ReplayServer.episode_messages counts them on arrival, before it)
     insert_payload = service.insert_payload
 
     def timed_insert(payload: bytes) -> bool:
         ok = insert_payload(payload)
         last_insert[0] = time.monotonic()
+        finished[0] += 1
         return ok
 
     service.insert_payload = timed_insert
@@ -163,6 +173,7 @@ def scale_server_child(zcfg, run_id: str, env_id: str, prefill: int, max_batch_s
                     {
                         "inserted": service.inserted,
                         "messages": server.episode_messages,
+                        "finished": finished[0],
                         "rejected": service.rejected,
                         "reason": service.last_reject_reason,
                         "last_insert": last_insert[0],
@@ -406,10 +417,11 @@ class Rig:
         if mode != "idle":
             for _, _, o, s, c in self.gather(f"finished the {mode} window", seconds + 120.0):
                 offered, sent, prod_cpu = offered + o, sent + s, prod_cpu + c
-        # Every message sent is on a reliable link: wait (bounded) until the server has counted all of them.
+        # Every message sent is on a reliable link: wait (bounded) until the server has inserted all of them (the
+        # insert count, not the arrival count, which moves before the insert ends: see the module docstring).
         c1 = self.counts()
         deadline = time.monotonic() + 60.0
-        while c1["messages"] - c0["messages"] < sent and time.monotonic() < deadline:
+        while c1["finished"] - c0["finished"] < sent and time.monotonic() < deadline:
             time.sleep(0.02)
             c1 = self.counts()
         cpu = proc_cpu_s(self.server.pid) - cpu0
@@ -418,12 +430,15 @@ class Rig:
         if c1["rejected"] != c0["rejected"]:
             raise RuntimeError(f"{self.sc.env_id}: the server rejected messages: {c1['reason']}")
         accepted = c1["inserted"] - c0["inserted"]
-        if mode != "idle" and accepted != sent * self.per_msg:
-            raise RuntimeError(
-                f"{self.sc.env_id} N={n} {mode}: {accepted} transitions counted where {sent * self.per_msg} were sent"
-            )
+        counted = c1["finished"] - c0["finished"]  # messages inserted (none rejected: checked above)
+        if accepted != counted * self.per_msg:  # a bug of the benchmark's own, not a figure
+            raise RuntimeError(f"{self.sc.env_id} N={n} {mode}: {accepted} transitions in {counted} messages of "
+                               f"{self.per_msg}")
         span = max(t_end, c1["last_insert"]) - t_go if accepted else seconds
         return {
+            "sent": sent,
+            "counted": counted,
+            "dropped": sent - counted,
             "offered_tps": offered * self.per_msg / seconds,
             "sent_tps": sent * self.per_msg / seconds,
             "accepted_tps": accepted / span,
@@ -500,6 +515,9 @@ def measure(sc: Scenario, plan: Plan) -> dict:
                             "producer_rss_mib": prod_rss / 1024,
                             "open_s": t_open,
                             "load1": paced["load1"],
+                            "sent_msgs": paced["sent"],
+                            "counted_msgs": paced["counted"],
+                            "dropped_msgs": paced["dropped"],
                         }
                     )
                     r = rows[-1]
@@ -512,7 +530,8 @@ def measure(sc: Scenario, plan: Plan) -> dict:
                         f"{r['sample_p50_idle_ms']:.1f}/{r['sample_p95_idle_ms']:.1f} ms; server CPU "
                         f"{r['server_cpu_share']:.2f} core (idle {r['server_cpu_share_idle']:.2f}); producers CPU "
                         f"{r['producer_cpu_share']:.2f} core; server RSS {r['server_rss_mib']:.0f} MiB; producers RSS "
-                        f"{r['producer_rss_mib']:.0f} MiB; load {r['load1']:.2f}",
+                        f"{r['producer_rss_mib']:.0f} MiB; load {r['load1']:.2f}; messages sent {r['sent_msgs']:,} "
+                        f"counted {r['counted_msgs']:,} dropped {r['dropped_msgs']:,}",
                     )
                 for k, (n, r) in enumerate(zip(plan.actors, rows, strict=True)):
                     unpaced = rig.window(probe, n, "unpaced", plan.unpaced_s, 100 + k)
@@ -530,6 +549,9 @@ def measure(sc: Scenario, plan: Plan) -> dict:
                             "unpaced_producer_cpu_share": unpaced["producer_cpu_share"],
                             "server_hwm_mib": unpaced["hwm_mib"],
                             "unpaced_load1": unpaced["load1"],
+                            "unpaced_sent_msgs": unpaced["sent"],
+                            "unpaced_counted_msgs": unpaced["counted"],
+                            "unpaced_dropped_msgs": unpaced["dropped"],
                         }
                     )
                     say(
@@ -538,7 +560,9 @@ def measure(sc: Scenario, plan: Plan) -> dict:
                         f"({r['unpaced_accepted_eps']:,.0f} episodes/s; server {r['unpaced_server_cpu_share']:.2f} core, "
                         f"{r['unpaced_tps_per_ingest_cpu_s']:,.0f} per ingest CPU-second; producers "
                         f"{r['unpaced_producer_cpu_share']:.2f} core); sample p50/p95 {r['unpaced_sample_p50_ms']:.1f}/"
-                        f"{r['unpaced_sample_p95_ms']:.1f} ms; load {r['unpaced_load1']:.2f}",
+                        f"{r['unpaced_sample_p95_ms']:.1f} ms; load {r['unpaced_load1']:.2f}; messages sent "
+                        f"{r['unpaced_sent_msgs']:,} counted {r['unpaced_counted_msgs']:,} dropped "
+                        f"{r['unpaced_dropped_msgs']:,}",
                     )
                 failures = probe.failures
         finally:
@@ -575,6 +599,7 @@ def summarise(sc: Scenario, rows: list[dict]) -> dict:
         "learners_fed_at_ceiling": ceiling / sc.consumed_per_s,
         "server_core_share_per_learner": learner_share,
         "learners_per_server_core": 1.0 / learner_share if learner_share > 0 else float("nan"),
+        "dropped_msgs": sum(r.get("dropped_msgs", 0) + r.get("unpaced_dropped_msgs", 0) for r in rows),
         "server_rss_kib_per_actor": (
             1024 * (last["server_rss_open_mib"] - first["server_rss_open_mib"]) / (last["actors"] - first["actors"])
             if last["actors"] > first["actors"]
@@ -605,7 +630,8 @@ def run(quick: bool = False) -> dict:
             f"samples_per_insert {SAMPLES_PER_INSERT:g} = {s['actors_per_learner']:.2f} actors, and costs the server "
             f"{s['server_core_share_per_learner']:.3f} core ({s['learners_per_server_core']:.0f} learners per server "
             f"core); server RSS {s['server_rss_before_buffer_mib']:.0f} MiB before its {s['buffer_mib']:.0f} MiB "
-            f"buffer, {s['server_rss_kib_per_actor']:.0f} KiB more per actor session",
+            f"buffer, {s['server_rss_kib_per_actor']:.0f} KiB more per actor session; {s['dropped_msgs']} messages "
+            "dropped (sent, never inserted)",
         )
     head = results[FETCH_PUSH]["rows"][-1]
     load_end = load_note()

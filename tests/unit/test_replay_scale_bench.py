@@ -91,7 +91,13 @@ def test_quick_run_prints_one_json_record_with_every_environment_and_n():
             assert r["unpaced_accepted_tps"] > r["accepted_tps"]  # unpaced goes past a real actor's pace
             assert 0 < r["sample_p50_ms"] <= r["sample_p95_ms"] and 0 < r["sample_p50_idle_ms"]
             assert r["server_rss_mib"] > rec["summary"][sc.env_id]["buffer_mib"]  # the buffer is faulted in
+            # what the server inserted never exceeds what was put, and a drop is a figure (sent - counted), not a
+            # crash: on loopback with reliable, blocking publishers it is 0, but nothing resends what Zenoh loses
+            for mode in ("", "unpaced_"):
+                sent, counted = r[f"{mode}sent_msgs"], r[f"{mode}counted_msgs"]
+                assert 0 < counted <= sent and r[f"{mode}dropped_msgs"] == sent - counted
         s = rec["summary"][sc.env_id]
+        assert s["dropped_msgs"] == sum(r["dropped_msgs"] + r["unpaced_dropped_msgs"] for r in rows)
         assert s["sample_failures"] == 0
         assert s["actors_per_learner"] == pytest.approx(sc.consumed_per_s / sc.env_steps_per_s)
         assert math.isfinite(s["ceiling_tps"]) and s["ceiling_tps"] > 0
