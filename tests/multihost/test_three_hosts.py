@@ -12,8 +12,11 @@ docs/design.md for what goes wrong after an outage that way. The actors on B and
 as separate machines would: every payload crosses the veth (`weights_via_shm` stays 0). These components run open (no
 --zenoh-config, no credentials): acceptable here because the namespaces' network reaches nothing but themselves.
 
-One run, in phases that build on each other (the tests run in file order; each phase's numbers are kept in
-`PHASES` and printed as "multihost measurements" at the end of the session):
+One run, in phases that build on each other: one test, `test_a_run_across_three_hosts_in_phases`, runs them in
+order, each phase a function that returns what the later phases need (no state between tests); a failure names its
+phase. A phase that only checks (2b, 4b: nothing after them uses what they see) does not stop the run: the test goes
+on with the later phases and fails at the end naming every phase that failed. What each phase measured is printed as
+"multihost measurements" at the end of the session:
 
 1. training proceeds with the actors on B and C (the learner counts both alive; both actors' episodes reach A);
 2. an actor started later on C: its episodes arrive -- and it should act with the current weights from its first
@@ -37,6 +40,7 @@ so that actors never wait for the learner and the timings measure the network an
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -69,9 +73,6 @@ CONFIG = {
     "replay": {"capacity": 500_000, "samples_per_insert": 0.0, "snapshot": "off"},
     "learner": {"hidden": 64, "batch_size": 128, "checkpoint_every_s": 3.0, "publish_every": 1_000_000_000},
 }
-
-PHASES: dict[str, dict] = {}  # what each phase saw, for the phases after it
-
 
 def say(line: str) -> None:
     print(f"[multihost] {line}", flush=True)
@@ -163,7 +164,7 @@ def wait(run: Cluster, cond, what: str, timeout: float = T) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------- the run
-@pytest.fixture(scope="module")
+@pytest.fixture
 def run(netns_possible, tmp_path_factory):
     stale = remove_stale()
     if stale:
@@ -196,7 +197,7 @@ def run(netns_possible, tmp_path_factory):
 
 
 # -------------------------------------------------------------------------------------------------- 1. training
-def test_training_proceeds_with_actors_on_b_and_c(run):
+def training_proceeds_with_actors_on_b_and_c(run: Cluster) -> None:
     def training():
         rows = run.metrics()
         return len(rows) >= 2 and rows[-1]["actors_alive"] == 2 and rows[-1]["updates"] > rows[-2]["updates"] > 0
@@ -217,7 +218,8 @@ def test_training_proceeds_with_actors_on_b_and_c(run):
 
 
 # ------------------------------------------------------------------------------------------------ 2. late actor
-def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
+def a_late_actor_on_c_joins_and_its_episodes_arrive(run: Cluster) -> dict:
+    """Returns what the late actor's first episode acted with: {"current", "first_version", "launched"}."""
     current = max(versions_published(run.observed()))
     late = run.actor("actor_late", "c", LATE, "--mode", ACTOR_MODE)
     wait(run, lambda: len(episodes(run.observed(), LATE)) >= 3, "the late actor's episodes reaching A")
@@ -226,7 +228,7 @@ def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
     t_alive = alive_since(obs, "actor", LATE, 0)
     first_t, first_version = episodes(obs, LATE)[0][:2]
     weighted = next((e for e in episodes(obs, LATE) if e[1] > 0), None)
-    PHASES["late"] = {"current": current, "first_version": first_version, "launched": late.started}
+    seen = {"current": current, "first_version": first_version, "launched": late.started}
     measured("late actor: launch -> liveliness seen on A", f"{t_alive - late.started:.1f} s")
     measured("late actor: launch -> first episode on A",
              f"{first_t - late.started:.1f} s, policy_version {first_version} (current: {current})")
@@ -236,17 +238,16 @@ def test_a_late_actor_on_c_joins_and_its_episodes_arrive(run):
     if own:
         measured("late actor: its log", own.group(0))
     assert not replay_consistent(obs), replay_consistent(obs)
+    return seen
 
 
-def test_the_late_actor_acts_with_the_current_weights_from_its_first_episode(run):
-    late = PHASES.get("late")
-    assert late is not None, "the late-actor phase did not run"
+def the_late_actor_acts_with_the_current_weights_from_its_first_episode(late: dict) -> None:
     assert late["first_version"] == late["current"] > 0, (
         f"first episode of the late actor: policy_version {late['first_version']}, current {late['current']}")
 
 
 # ----------------------------------------------------------------------------------------- 3. learner restarted
-def test_actors_on_b_and_c_follow_a_learner_killed_and_resumed(run):
+def actors_on_b_and_c_follow_a_learner_killed_and_resumed(run: Cluster) -> None:
     ckpt = run.run_dir / "checkpoints" / "latest.pt"
     wait(run, ckpt.exists, "the learner's first checkpoint")
     old = set(versions_published(run.observed()))
@@ -280,7 +281,7 @@ def test_actors_on_b_and_c_follow_a_learner_killed_and_resumed(run):
 
 
 # ------------------------------------------------------------------------------------------------ 4. link down
-def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
+def b_reconnects_by_itself_after_its_link_is_down_for_20_s(run: Cluster) -> None:
     hosts = run.hosts
     start = time.time()
     wait(run, lambda: len(episodes(run.observed(), B, start)) >= 2, "B's actor producing")
@@ -304,7 +305,6 @@ def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
         since = t1 if u1 != u0 else since
         longest = max(longest, t1 - since)
     lost = stats(obs, "actor", B)["episodes"] - episode_count(obs, B)
-    PHASES["outage"] = {"t_up": t_up}
     measured("B link up -> B's first episode on A", f"{t_back - t_up:.1f} s")
     back = alive_since(obs, "actor", B, t_down)
     measured("B link up -> B's liveliness seen on A again",
@@ -323,8 +323,7 @@ def test_b_reconnects_by_itself_after_its_link_is_down_for_20_s(run):
     assert not replay_consistent(obs), replay_consistent(obs)
 
 
-def test_every_episode_b_collected_while_cut_off_arrives(run):
-    assert "outage" in PHASES, "the link-down phase did not run"
+def every_episode_b_collected_while_cut_off_arrives(run: Cluster) -> None:
     # B numbers its messages (seq 1, 2, ... of its sender nonce) and its stats say the last one it put: once every
     # one has arrived, A has heard each seq up to it -- none lost with the cut link -- and at least as many episodes
     # as B's stats say it sent. Resends of what replay already had are counted as duplicates there, not inserted.
@@ -352,7 +351,7 @@ def test_every_episode_b_collected_while_cut_off_arrives(run):
 
 
 # --------------------------------------------------------------------------------------------------- 5. the end
-def test_the_learner_stop_ends_every_host_cleanly(run):
+def the_learner_stop_ends_every_host_cleanly(run: Cluster) -> None:
     run.procs["learner"].signal(signal.SIGTERM)
     codes = {}
     for name in ("learner", "replay", "actor_b", "actor_c", "actor_late"):
@@ -371,3 +370,48 @@ def test_the_learner_stop_ends_every_host_cleanly(run):
     ours = set(run.hosts.ns.values())
     run.hosts.close()
     assert not ours & set(list_namespaces())
+
+
+# ------------------------------------------------------------------------------------------------ the phases, in order
+class Phases:
+    """Runs the phases in order and names the one that failed. A phase with `goes_on=True` only checks (the later
+    phases do not use what it sees): its failure is kept and the run goes on; `done()` fails naming all of them."""
+
+    def __init__(self) -> None:
+        self.failed: list[str] = []
+
+    @contextlib.contextmanager
+    def __call__(self, name: str, goes_on: bool = False):
+        say(f"phase {name}")
+        try:
+            yield
+        except AssertionError as e:
+            if not goes_on:
+                raise AssertionError(f"phase {name}: {e}") from e
+            self.failed.append(f"phase {name}: {e}")
+            say(f"phase {name} FAILED (the run goes on): {e}")
+
+    def done(self) -> None:
+        assert not self.failed, "\n\n".join(self.failed)
+
+
+# The whole run in one test: 1.5 minutes on a quiet 2-core machine, 4 at a load of 10; each of its waits is bounded
+# by T.
+@pytest.mark.timeout(1800)
+def test_a_run_across_three_hosts_in_phases(run):
+    phase = Phases()
+    with phase("1. training proceeds with the actors on B and C"):
+        training_proceeds_with_actors_on_b_and_c(run)
+    with phase("2. a late actor on C joins and its episodes arrive"):
+        late = a_late_actor_on_c_joins_and_its_episodes_arrive(run)
+    with phase("2b. the late actor acts with the current weights from its first episode", goes_on=True):
+        the_late_actor_acts_with_the_current_weights_from_its_first_episode(late)
+    with phase("3. the actors on B and C follow a learner killed and resumed"):
+        actors_on_b_and_c_follow_a_learner_killed_and_resumed(run)
+    with phase("4. B reconnects by itself after its link is down for 20 s"):
+        b_reconnects_by_itself_after_its_link_is_down_for_20_s(run)
+    with phase("4b. every episode B collected while cut off arrives", goes_on=True):
+        every_episode_b_collected_while_cut_off_arrives(run)
+    with phase("5. the learner's stop ends every host cleanly"):
+        the_learner_stop_ends_every_host_cleanly(run)
+    phase.done()
