@@ -219,9 +219,7 @@ def _positive_finite(obj: dict, name: str) -> float:
     return v
 
 
-def _text(obj: dict, name: str, default: str | None = None, limit: int = MAX_TEXT) -> str:
-    if default is not None and name not in obj:
-        return default
+def _text(obj: dict, name: str, limit: int = MAX_TEXT) -> str:
     v = _req(obj, name, str)
     if len(v) > limit:
         raise _fail(name, "range", f"{len(v)} characters (at most {limit})")
@@ -243,8 +241,8 @@ class Episodes:
     success [n] (``info["is_success"]`` at the last step), ep_return [n] (sum of extrinsic rewards).
 
     sender, seq: acknowledged delivery (docs/design.md, "Delivery of episodes"): the actor process's nonce
-    (`new_sender_nonce`) and the message's number among that sender's puts (1, 2, 3, ...). seq 0 (and a message
-    without the fields, from an older sender) is "not acknowledged": inserted as it comes, never deduplicated.
+    (`new_sender_nonce`) and the message's number among that sender's puts (1, 2, 3, ...). seq 0 (sender 0) is "not
+    acknowledged": inserted as it comes, never deduplicated.
     resend_from: the oldest seq the sender may still resend (its oldest unacknowledged message, or this one): the
     seqs below it that never arrived were given up, and the replay server stops waiting for them (0: not said).
     """
@@ -291,9 +289,8 @@ class Episodes:
         o = _decode(payload, "episodes", max_bytes)
         actor_id = _int_in(o, "actor_id", 0, MAX_ACTOR_ID)
         version = _int_in(o, "policy_version", 0, MAX_POLICY_VERSION)
-        # absent in an older sender's messages: 0, not acknowledged; present, they are checked as strictly as the rest
-        sender = _int_in(o, "sender", 0, MAX_SENDER) if "sender" in o else 0
-        seq = _int_in(o, "seq", 0, MAX_SEQ) if "seq" in o else 0
+        sender = _int_in(o, "sender", 0, MAX_SENDER)
+        seq = _int_in(o, "seq", 0, MAX_SEQ)
         if seq and not sender:
             raise _fail("sender", "range", f"0 with seq {seq}: a numbered message needs its sender's nonce")
         resend_from = _int_in(o, "resend_from", 0, MAX_SEQ) if "resend_from" in o else 0
@@ -626,13 +623,13 @@ class Weights:
     @_only_message_errors("weights")
     def decode(cls, payload: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Weights:
         """Besides structure: incarnation in [0, MAX_INCARNATION], policy_version in [1, MAX_POLICY_VERSION], env_steps
-        (absent: 0) in [0, MAX_ENV_STEPS], layer
+        in [0, MAX_ENV_STEPS], layer
         values within +-MAX_ABS_WEIGHT, normaliser std > 0, max_action / clip_obs / clip_range finite and > 0 (all
         finite)."""
         o = _decode(payload, "weights", max_bytes)
         incarnation = _int_in(o, "incarnation", 0, MAX_INCARNATION)
         version = _int_in(o, "policy_version", 1, MAX_POLICY_VERSION)
-        env_steps = _int_in(o, "env_steps", 0, MAX_ENV_STEPS) if "env_steps" in o else 0
+        env_steps = _int_in(o, "env_steps", 0, MAX_ENV_STEPS)
         raw_layers = _req(o, "layers", list)
         if not raw_layers:
             raise _fail("layers", "shape", "empty")
@@ -722,4 +719,4 @@ class Control:
         cmd = _req(o, "command", str)
         if cmd not in CONTROL_COMMANDS:
             raise _fail("command", "unknown", f"unknown {cmd[:64]!r}")
-        return cls(cmd, _text(o, "reason", default=""))
+        return cls(cmd, _text(o, "reason"))

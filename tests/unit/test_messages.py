@@ -216,7 +216,8 @@ def test_stats_values_are_flat_scalars():
 
 def test_control_reason_is_a_short_string():
     assert Control.decode(Control("stop", "budget reached").encode()).reason == "budget reached"
-    for reason in (7, ["x"], "r" * 2000):
+    assert Control.decode(Control("stop").encode()).reason == ""  # no reason: an empty one, on the wire too
+    for reason in (7, ["x"], "r" * 2000, None):  # None: absent, which schema version 1 never sends
         with pytest.raises(MessageError, match="reason"):
             Control.decode(_tamper(Control("stop").encode(), reason=reason))
 
@@ -247,7 +248,8 @@ def test_weights_carry_the_runs_env_steps_for_the_schedule():
     w = _weights()
     w.env_steps = 326_000
     assert Weights.decode(w.encode()).env_steps == 326_000
-    assert Weights.decode(_tamper(w.encode(), env_steps=None)).env_steps == 0  # a sender that does not say: 0
+    with pytest.raises(MessageError, match="env_steps"):  # schema version 1 always carries it
+        Weights.decode(_tamper(w.encode(), env_steps=None))
     assert Weights.decode(_tamper(w.encode(), env_steps=MAX_ENV_STEPS)).env_steps == MAX_ENV_STEPS
     for bad, reason in (("1", "env_steps.type"), (True, "env_steps.type"), (1.5, "env_steps.type"),
                         (-1, "env_steps.range"), (MAX_ENV_STEPS + 1, "env_steps.range")):
@@ -266,13 +268,17 @@ def test_new_incarnations_order_by_start_time_and_never_go_back():
     assert 0 < new_incarnation() < 2**63 and key_weights_latest("r1") == "coop/r1/weights/latest"
 
 
-def test_episodes_carry_their_sender_and_seq_and_older_messages_are_unnumbered():
+def test_episodes_carry_their_sender_and_seq_and_seq_0_is_unnumbered():
     e = make_episodes(2, 5)
     e.sender, e.seq = MAX_SENDER, 41
     d = Episodes.decode(e.encode())
     assert (d.sender, d.seq) == (MAX_SENDER, 41)
-    old = Episodes.decode(_tamper(e.encode(), sender=None, seq=None))  # an older actor's message
-    assert (old.sender, old.seq) == (0, 0)
+    unnumbered = make_episodes(2, 5)  # sender 0, seq 0: not acknowledged, never deduplicated
+    assert (Episodes.decode(unnumbered.encode()).sender, Episodes.decode(unnumbered.encode()).seq) == (0, 0)
+    for field in ("sender", "seq"):  # schema version 1 always carries both: a message without one is malformed
+        with pytest.raises(MessageError, match=field) as info:
+            Episodes.decode(_tamper(e.encode(), **{field: None}))
+        assert info.value.reason == f"{field}.missing"
     for field, value, reason in (("seq", -1, "seq.range"), ("seq", 2**63, "seq.range"), ("sender", 2**63, "sender.range"),
                                  ("sender", -3, "sender.range"), ("seq", True, "seq.type"), ("sender", 1.5, "sender.type"),
                                  ("sender", 0, "sender.range")):  # a numbered message needs its sender
