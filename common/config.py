@@ -368,6 +368,24 @@ class ReplayConfig:
         "batches (the oldest beyond it dropped, counted); 0: none drawn, which saves the draw at every insert; -1: "
         f"{NORM_ROWS_KEPT} when the run's learner config says 'episodes', else 0.",
     )
+    max_episodes_per_message: int = _f(
+        0,
+        "Most episodes one episodes message may carry (an actor puts one round of its envs_per_actor environments "
+        "per message); more are rejected (episodes.n.range). 0: the run's envs_per_actor (a `coop replay` reads it "
+        "from --config's actor keys, else its default).",
+    )
+    actor_env_steps_per_s: float = _f(
+        20000.0,
+        "Each actor id's share of inserts, a token bucket: this many env steps a second (several times what one actor "
+        "process steps at full speed), up to --actor-burst-episodes at once; beyond it an actor's messages are "
+        "rejected (episodes.rate.actor), never evicting others' data. 0: no bucket.",
+    )
+    actor_burst_episodes: int = _f(
+        0,
+        "Episodes an actor id may send at once (its token bucket's size, and what it may land while the "
+        "samples-per-insert limiter is closed when first heard: what it held while no replay server was reachable). "
+        "0: the run's max_held_episodes + 2 x envs_per_actor.",
+    )
     max_version_lead: int = _f(
         1000,
         "How far an episode's policy_version may run ahead of the learner's latest reported version (the learner "
@@ -378,6 +396,10 @@ class ReplayConfig:
         _positive(self, "capacity", "batches_per_reply", "snapshot_every_s", "max_abs_value", "max_message_mb")
         if self.snapshot not in SNAPSHOT_MODES:
             raise ConfigError(f"snapshot: must be one of {', '.join(SNAPSHOT_MODES)}, got {self.snapshot!r}")
+        if self.max_episodes_per_message < 0 or self.actor_burst_episodes < 0:
+            raise ConfigError("max_episodes_per_message / actor_burst_episodes: must be >= 0 (0: from the actors' config)")
+        if not (math.isfinite(self.actor_env_steps_per_s) and self.actor_env_steps_per_s >= 0):
+            raise ConfigError(f"actor_env_steps_per_s: must be finite and >= 0, got {self.actor_env_steps_per_s}")
         if self.max_version_lead < 0:
             raise ConfigError(f"max_version_lead: must be >= 0, got {self.max_version_lead}")
         if self.norm_rows_kept < -1:
@@ -677,6 +699,18 @@ def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:
     if rc.norm_rows_kept == -1:
         source = lc.normalizer_source if lc is not None else flat.get("normalizer_source", defaults.normalizer_source)
         rc.norm_rows_kept = NORM_ROWS_KEPT if source == "episodes" else 0
+    ac = cfgs.get("actor")
+    actor_defaults = ActorConfig()
+
+    def actor(name: str) -> int:
+        if ac is not None:
+            return getattr(ac, name)
+        return _coerce(name, flat[name], int) if name in flat else getattr(actor_defaults, name)
+
+    if rc.max_episodes_per_message == 0:  # what the run's actors put per message: one round
+        rc.max_episodes_per_message = actor("envs_per_actor")
+    if rc.actor_burst_episodes == 0:  # what one may send at once: its hold, after a replay server came back
+        rc.actor_burst_episodes = actor("max_held_episodes") + 2 * actor("envs_per_actor")
     if lc is not None and lc.batch_size > rc.max_batch_size:
         raise ConfigError(
             f"max_batch_size: {rc.max_batch_size} is below batch_size {lc.batch_size}: the replay server would refuse "

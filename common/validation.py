@@ -57,10 +57,12 @@ def check_episodes(
     max_abs_value: float,
     max_episodes: int | None = None,
     max_policy_version: int | None = None,
+    max_per_message: int | None = None,
 ) -> None:
     """Episodes of this run: its horizon and dimensions; actions within +-max_action (relative tolerance
     ACTION_TOLERANCE); observations and goals within +-max_abs_value; success in [0, 1]; returns within
-    +-max_abs_value * horizon; at most `max_episodes` episodes; policy_version at most `max_policy_version`."""
+    +-max_abs_value * horizon; at most `max_episodes` episodes (what the buffer holds) and at most `max_per_message`
+    (an actor's round: its envs_per_actor); policy_version at most `max_policy_version`."""
     n, t = eps.n, spec.horizon
     _dims(
         {"obs": eps.obs, "achieved_goal": eps.achieved_goal, "desired_goal": eps.desired_goal, "actions": eps.actions},
@@ -73,6 +75,9 @@ def check_episodes(
     )
     if max_episodes is not None and n > max_episodes:
         raise _err("actions", "range", f"{n} episodes in one message, more than the buffer holds ({max_episodes})")
+    if max_per_message is not None and n > max_per_message:
+        raise _err("n", "range", f"{n} episodes in one message; an actor puts one round of at most {max_per_message} "
+                   "(envs_per_actor)")
     _within(eps.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
     for name in ("obs", "achieved_goal", "desired_goal"):
         _within(getattr(eps, name), max_abs_value, name, "max_abs_value")

@@ -19,6 +19,7 @@ from common.messages import Ack, Batches, Episodes, MessageError, ReplayStatus
 from common.policy_lag import LagSummary, episode_lag
 from common.rejections import Rejections
 from common.validation import check_episodes
+from replay_server.actor_share import ActorShare, Refused
 from replay_server.buffer import EpisodeBuffer
 from replay_server.dedup import Arrival, SenderTable, max_seq_ahead
 from replay_server.her import RewardFn, her_normalizer_rows
@@ -73,10 +74,16 @@ class ReplayService:
         # Acknowledged delivery (docs/design.md, "Delivery of episodes"): numbered messages are deduplicated per
         # sender, and each one received (inserted, rejected or a duplicate) is acknowledged through `on_ack`.
         self.on_ack = on_ack
-        if max_held_episodes is None:
-            from common.config import ActorConfig
+        from common.config import ActorConfig
 
+        if max_held_episodes is None:
             max_held_episodes = ActorConfig().max_held_episodes
+        # Each actor's share (replay_server/actor_share.py): its token bucket, and what it may land while the
+        # limiter is closed. A config not resolved against a run's actors (0) takes the actors' defaults.
+        per_round = cfg.max_episodes_per_message or ActorConfig().envs_per_actor
+        burst = cfg.actor_burst_episodes or max_held_episodes + 2 * per_round
+        self.share = ActorShare(cfg.actor_env_steps_per_s, burst * spec.horizon, 2 * per_round, burst)
+        self._closed_spells = 0  # how many times the limiter closed: each spell gives every actor a round's credit
         # under _insert_lock, so a snapshot's table matches its episodes
         self.senders = SenderTable(max_ahead=max_seq_ahead(max_held_episodes))
         # actor_id -> [sender, time.monotonic() it was last stored from]: who speaks for each id (under _insert_lock)
@@ -187,7 +194,19 @@ class ReplayService:
             self.cfg.max_abs_value,
             max_episodes=self.buffer.max_episodes,
             max_policy_version=None if lv is None else lv + self.cfg.max_version_lead,
+            max_per_message=self.cfg.max_episodes_per_message or None,
         )
+
+    def _admit_locked(self, eps: Episodes) -> None:
+        """This actor's share (`replay_server.actor_share`): its token bucket, and the samples-per-insert limiter
+        enforced here, not only asked of actors; raises MessageError (``rate.actor``, ``flow.closed``)."""
+        with self._lock:
+            open_ = self._insert_allowed_locked()
+            spell = self._closed_spells
+        try:
+            self.share.admit(eps.actor_id, eps.n, eps.n * self.buffer.horizon, open_, spell, time.monotonic())
+        except Refused as e:
+            raise MessageError(str(e), reason=e.reason) from None
 
     def insert_payload(self, payload: bytes) -> bool:
         """Decode, validate against the run and insert one wire message; True when inserted. A bad message is
@@ -220,6 +239,7 @@ class ReplayService:
                         )
                     self._owner_check(eps)
                 self.check(eps)
+                self._admit_locked(eps)
                 self._insert_locked(eps)
                 if eps.seq:
                     self.seqs_given_up += self.senders.accept(eps.actor_id, eps.sender, eps.seq, eps.resend_from)
@@ -264,6 +284,7 @@ class ReplayService:
         """Actor `actor_id`'s liveliness token went away: the next sender heard on that id (its successor) owns it."""
         with self._insert_lock:
             self._owners.pop(actor_id, None)
+            self.share.release(actor_id)
 
     @property
     def rejected(self) -> int:
@@ -324,6 +345,8 @@ class ReplayService:
         now = self._insert_allowed_locked()
         if now != self._flow_state:
             self._flow_state = now
+            if not now:
+                self._closed_spells += 1
             return now
         return None
 
