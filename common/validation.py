@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from common.envs import EnvSpec
+from common.envs.bounds import EnvBounds
 from common.messages import (
     MAX_ACTOR_ID,
     MAX_POLICY_VERSION,
@@ -88,6 +89,28 @@ def check_episodes(
         raise _err(
             "policy_version", "ahead", f"{eps.policy_version} is newer than the learner's latest ({max_policy_version})"
         )
+
+
+def check_plausible(eps: Episodes, bounds: EnvBounds) -> None:
+    """Episodes the environment could have produced (`common.envs.bounds`): each observation and goal dimension
+    within its own range (``<field>.env_range``); where the env says so, the desired goal constant within each
+    episode (``desired_goal.varies``) and the achieved goal equal to its slice of the observation
+    (``achieved_goal.mismatch``). Call after `check_episodes` (the shapes are the run's)."""
+    for name, lo, hi in (("obs", bounds.obs_lo, bounds.obs_hi), ("achieved_goal", bounds.goal_lo, bounds.goal_hi),
+                         ("desired_goal", bounds.goal_lo, bounds.goal_hi)):
+        a = getattr(eps, name)
+        lo_, hi_ = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+        if a.size and not ((a >= lo_) & (a <= hi_)).all():
+            bad = np.argwhere(~((a >= lo_) & (a <= hi_)))[0]
+            d = int(bad[-1])
+            raise _err(name, "env_range", f"{float(a[tuple(bad)]):.3g} in dimension {d}, outside this env's plausible "
+                       f"[{lo[d]:g}, {hi[d]:g}] (common/envs/bounds.py)")
+    if bounds.goal_constant and eps.desired_goal.size and not (eps.desired_goal == eps.desired_goal[:, :1]).all():
+        raise _err("desired_goal", "varies", "the desired goal changes within an episode; this env's is constant")
+    if bounds.achieved_in_obs is not None and eps.obs.size:
+        a, b = bounds.achieved_in_obs
+        if not np.array_equal(eps.achieved_goal, eps.obs[:, :, a:b]):
+            raise _err("achieved_goal", "mismatch", f"not the observation's [{a}:{b}], which this env's achieved goal is")
 
 
 def check_weights(

@@ -24,6 +24,7 @@ def _spec_and_reward(cfgs: dict):
 def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
     """The replay service, restored from RUN_DIR/replay/buffer.snapshot when snapshots are on and one exists, with
     its snapshotter (None when snapshots are off)."""
+    from common.envs.bounds import env_bounds
     from common.runfiles import replay_snapshot_path
     from replay_server.service import ReplayService
     from replay_server.snapshot import Snapshotter, snapshot_enabled
@@ -31,7 +32,8 @@ def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
     rc = cfgs["replay"]
     actor = cfgs.get("actor")  # the run's actors' bound on what they hold (standalone `coop replay`: the default)
     service = ReplayService(spec, rc, rfn, seed=cfgs["run"].seed,
-                            max_held_episodes=None if actor is None else actor.max_held_episodes)
+                            max_held_episodes=None if actor is None else actor.max_held_episodes,
+                            bounds=env_bounds(cfgs["env"].env))
     if not snapshot_enabled(rc.snapshot, cfgs["run"].total_env_steps, rc.snapshot_min_env_steps):
         return service, None
     snap = Snapshotter(service, replay_snapshot_path(run_dir), rc.snapshot_every_s, log=_say)

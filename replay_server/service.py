@@ -15,10 +15,11 @@ import numpy as np
 
 from common.config import NORM_ROWS_KEPT, ReplayConfig
 from common.envs import EnvSpec
+from common.envs.bounds import EnvBounds
 from common.messages import Ack, Batches, Episodes, MessageError, ReplayStatus
 from common.policy_lag import LagSummary, episode_lag
 from common.rejections import Rejections
-from common.validation import check_episodes
+from common.validation import check_episodes, check_plausible
 from replay_server.actor_share import ActorShare, Refused
 from replay_server.buffer import EpisodeBuffer
 from replay_server.dedup import Arrival, SenderTable, max_seq_ahead
@@ -41,10 +42,13 @@ class ReplayService:
         on_flow_change: Callable[[bool], None] | None = None,
         on_ack: Callable[[Ack], None] | None = None,
         max_held_episodes: int | None = None,
+        bounds: EnvBounds | None = None,
     ) -> None:
         """`max_held_episodes`: the run's actors' (`ActorConfig.max_held_episodes`; None: its default), the bound on
-        how far one sender's seqs may jump (`replay_server.dedup.max_seq_ahead`)."""
+        how far one sender's seqs may jump (`replay_server.dedup.max_seq_ahead`). `bounds`: the env's plausible
+        values (`common.envs.bounds.env_bounds`; None: only --max-abs-value)."""
         self.spec = spec
+        self.bounds = bounds
         self.cfg = cfg
         self.reward_fn = reward_fn
         self.buffer = EpisodeBuffer(spec, cfg.capacity)
@@ -196,6 +200,8 @@ class ReplayService:
             max_policy_version=None if lv is None else lv + self.cfg.max_version_lead,
             max_per_message=self.cfg.max_episodes_per_message or None,
         )
+        if self.bounds is not None:
+            check_plausible(eps, self.bounds)
 
     def _admit_locked(self, eps: Episodes) -> None:
         """This actor's share (`replay_server.actor_share`): its token bucket, and the samples-per-insert limiter

@@ -46,6 +46,7 @@ pytestmark = pytest.mark.timeout(400)
 
 OBS, GOAL, ACT, T = 10, 3, 4, 50  # FetchReach-v4
 COOP = [sys.executable, "-m", "coop"]
+ABSURD = 134  # observations and goals at +-9e3: the issue's attack that ended a run at 0.0 success
 
 
 def _episodes(**over) -> bytes:
@@ -113,6 +114,8 @@ EXPECT = {
         "episodes.obs.mismatch": 1, "episodes.actions.mismatch": 1, "episodes.policy_version.ahead": 1,
         "episodes.policy_version.range": 1, "episodes.actor_id.type": 1, "episodes.obs.non_finite": 1,
         "episodes.obs.dtype": 1, "episodes.obs.shape": 1, "episodes.msgpack": 1, "episodes.success.range": 1,
+        # issue 29's measured attack: well-formed, finite, within the old one-for-all 1e4, absurd for FetchReach
+        "episodes.obs.env_range": ABSURD,
         "batch_request.batch_size.range": 1, "batch_request.n_batches.range": 1, "batch_request.msgpack": 1,
         "batch_request.batch_size.type": 1, "control.msgpack": 1, "control.reason.type": 1,
         "learner_stats.policy_version.range": 1, "learner_stats.policy_version.ahead": 1,
@@ -156,6 +159,10 @@ def _attack(sessions: dict, run_id: str, learner_version: int, actor_version: in
     pub = _publisher(actor, key_episodes(run_id))
     for _ in range(20):  # the measured attack: finite, well-formed, absurd
         pub.put(_episodes(actions=np.full((1, T, ACT), 1e30, np.float32)))
+    for i in range(ABSURD):  # plausible shapes, |value| 9e3 < 1e4: only FetchReach's own ranges stop them
+        v = 9e3 * (1 if i % 2 else -1)
+        pub.put(_episodes(obs=np.full((1, T + 1, OBS), v, np.float32), achieved_goal=np.full((1, T + 1, GOAL), v, np.float32),
+                          desired_goal=np.full((1, T, GOAL), v, np.float32)))
     for payload in (
         _episodes(obs=np.full((1, T + 1, OBS), 1e30, np.float32)),
         _episodes(desired_goal=np.full((1, T, GOAL), 1e6, np.float32)),

@@ -178,3 +178,36 @@ def test_the_limiter_is_enforced_at_the_server_so_a_flood_cannot_spend_the_budge
         finally:
             sampling.set()
             sampler.join(timeout=10)
+
+
+def test_absurd_episodes_from_an_insider_are_refused_by_reason_and_a_real_actors_pass(tmp_path, fetch):
+    """Tighter bounds by meaning, over real Zenoh with an actor's password: a real actor's rounds pass FetchReach's
+    per-dimension ranges and goal checks; observations at +-9e3 (within the old one-for-all 1e4), a moving desired
+    goal and an achieved goal that is not the gripper's position are refused, each by its reason."""
+    from common.envs.bounds import env_bounds
+
+    spec, rfn = fetch
+    cfgs = _cfgs(samples_per_insert=0.0)
+    with Run(tmp_path, spec, replay_cfg=cfgs["replay"], reward=rfn, bounds=env_bounds(ENV)) as run:
+        svc = run.svc
+        actor = ActorProcess(cfgs, run.session("actor"), RUN, threading.Event())
+        try:
+            honest = [actor.collect() for _ in range(2)]
+        finally:
+            actor.close()
+        absurd = []
+        for sign in (1.0, -1.0):
+            e = dataclasses.replace(honest[0], obs=np.full_like(honest[0].obs, 9e3 * sign))
+            absurd.append(dataclasses.replace(e, achieved_goal=e.obs[:, :, :3].copy()))
+        moving = honest[1].desired_goal.copy()
+        moving[:, 25:] += 0.1
+        absurd.append(dataclasses.replace(honest[1], desired_goal=moving))
+        absurd.append(dataclasses.replace(honest[1], achieved_goal=honest[1].achieved_goal + 0.05))
+        pub = run.session("actor").declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: pub.matching_status.matching, what="the insider's publisher to match")
+        for e in absurd + honest:
+            pub.put(e.encode())
+        wait_until(lambda: svc.rejected == 4 and svc.buffer.episodes_inserted == 4, what="all six handled")
+        assert svc.rejections.counts() == {"episodes.obs.env_range": 2, "episodes.desired_goal.varies": 1,
+                                           "episodes.achieved_goal.mismatch": 1}
+        assert np.abs(svc.buffer.obs[: svc.buffer.n_episodes]).max() < 10  # none of it stored, so none normalised

@@ -54,8 +54,10 @@ REPO = Path(__file__).resolve().parents[2]
 class Run:
     """A secured hub with a replay server on it, and the files of every role."""
 
-    def __init__(self, tmp: Path, spec, tls: bool = False, replay_cfg: ReplayConfig | None = None, reward=None) -> None:
+    def __init__(self, tmp: Path, spec, tls: bool = False, replay_cfg: ReplayConfig | None = None, reward=None,
+                 bounds=None) -> None:
         self.dir = tmp
+        self.bounds = bounds
         self.replay_cfg = replay_cfg or ReplayConfig(min_size_to_sample=1, samples_per_insert=0.0, max_batch_size=64)
         self.reward = reward or sparse_reward()
         self.ep = f"{'tls/localhost' if tls else 'tcp/127.0.0.1'}:{free_tcp_port()}"
@@ -77,7 +79,7 @@ class Run:
 
     def __enter__(self) -> Run:
         self.hub = self.stack.enter_context(open_session(ZenohConfig(zenoh_config=str(self.dir / "hub.json5"), mode="router")))
-        self.svc = ReplayService(self.spec, self.replay_cfg, self.reward)
+        self.svc = ReplayService(self.spec, self.replay_cfg, self.reward, bounds=self.bounds)
         self.server = ReplayServer(self.hub, RUN, self.svc, stats_every_s=0.2)
         self.stack.callback(self.server.close)
         return self
