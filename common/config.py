@@ -66,7 +66,8 @@ class RunConfig:
         False,
         "`coop train`: no per-run credentials and no access control (anyone who can reach the run's loopback endpoint "
         "may join and publish). Default: a fresh password per role, written to RUN_DIR/zenoh/ (owner-only), and the "
-        "run's access control enforced by the hub; RUN_DIR/zenoh.json5 lets its owner join by hand.",
+        "run's access control enforced by the hub; RUN_DIR/zenoh.json5 lets its owner join by hand. `coop replay` (and "
+        "`coop learner --with-replay`): allow listening beyond loopback without authentication (refused otherwise).",
     )
     schedule: str = _f(
         "",
@@ -183,7 +184,10 @@ class ZenohConfig:
         "A Zenoh configuration file in Zenoh's own JSON5 format (authentication, TLS, access control, ...), merged "
         "under the flags: flags given with a non-default value win, defaults fill only what the file leaves unset.",
     )
-    mode: str = _f("peer", "Zenoh mode: peer, client or router.")
+    mode: str = _f(
+        "peer", "Zenoh mode: peer, client or router (`coop replay`, `learner`, `actor`: client unless --listen is "
+        "given or --config or --zenoh-config sets it, so that no direct peer link bypasses the router).",
+    )
     connect: list = _f([], "Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).", action="append")
     listen: list = _f([], "Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).", action="append")
     multicast_scouting: bool = _f(False, "Enable Zenoh multicast scouting (off: explicit endpoints only).")

@@ -65,6 +65,64 @@ def zenoh_config(cfg: ZenohConfig, client_connect_timeout_s: float = CLIENT_CONN
     return conf
 
 
+LOOPBACK_HOSTS = ("localhost", "::1", "[::1]")
+
+
+def _host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint ``proto/host:port[#...]`` (IPv6 in brackets)."""
+    addr = endpoint.split("/", 1)[-1].split("#", 1)[0]
+    return addr.rsplit(":", 1)[0] if ":" in addr else addr
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    host = _host(endpoint)
+    return host.startswith("127.") or host in LOOPBACK_HOSTS
+
+
+def _json(conf: zenoh.Config, key: str):
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # noqa: BLE001 - a key this zenoh does not know: unset
+        return None
+
+
+def unauthenticated_listeners(conf: zenoh.Config) -> list[str]:
+    """The endpoints a session of `conf` would listen on beyond loopback without authenticating who connects: none
+    for a client; a peer's or router's listen endpoints (Zenoh's default, every interface, when none are set) unless
+    user/password authentication (`transport/auth/usrpwd` with a users file) or mutual TLS (`tls/` endpoints with
+    `transport/link/tls/enable_mtls`) guards them."""
+    mode = _json(conf, "mode") or "peer"
+    if mode == "client":
+        return []
+    listen = _json(conf, "listen/endpoints")
+    if isinstance(listen, dict):  # per mode: {"router": [...], "peer": [...]}
+        listen = listen.get(mode)
+    endpoints = list(listen) if listen else [f"tcp/[::]:{7447 if mode == 'router' else 0} (Zenoh's default)"]
+    if _json(conf, "transport/auth/usrpwd/dictionary_file"):
+        return []
+    mtls = bool(_json(conf, "transport/link/tls/enable_mtls"))
+    return [ep for ep in endpoints if not is_loopback_endpoint(ep) and not (mtls and ep.startswith("tls/"))]
+
+
+def refuse_open_listeners(cfg: ZenohConfig, role: str, open_run: bool) -> None:
+    """Secure by default (issue 29): a `role` (router, replay server) that would listen beyond loopback without
+    authentication refuses to start, unless `open_run`. RuntimeError, one line naming the flag."""
+    if open_run:
+        return
+    bad = unauthenticated_listeners(zenoh_config(cfg))
+    if bad:
+        raise RuntimeError(
+            f"{role} would listen on {', '.join(bad)} without authentication: give --zenoh-config with the run's "
+            "credentials (user/password or mutual TLS; deploy/zenoh/), listen on loopback, or pass --open-run to "
+            "accept anyone who reaches it"
+        )
+
+
+def zenoh_file_sets(path: str, key: str) -> bool:
+    """Whether the Zenoh configuration file `path` sets `key` (False without a file)."""
+    return bool(path) and load_zenoh_file(path).get_json(key) != "null"
+
+
 @contextlib.contextmanager
 def open_session(cfg: ZenohConfig, client_connect_timeout_s: float = CLIENT_CONNECT_TIMEOUT_S) -> Iterator[zenoh.Session]:
     """A Zenoh session for `cfg`, closed on exit. RuntimeError (with Zenoh's reason) when it cannot be opened: a

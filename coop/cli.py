@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--config", help="TOML file with any of the flags below (flags override it).")
         if name == "learner":
             p.add_argument("--with-replay", action="store_true", help="Host the replay server in this process.")
+        if name == "router":
+            p.add_argument("--open-run", action=argparse.BooleanOptionalAction, default=False,
+                           help="Listen beyond loopback without authentication (anyone who reaches it may join). "
+                           "Default: refuse to start so, unless --zenoh-config authenticates (deploy/zenoh/).")
         add_config_args(p, sections)
     _add_tool_parsers(sub)
     return parser
@@ -56,7 +60,24 @@ def _add_tool_parsers(sub) -> None:
 
 def _resolve(args: argparse.Namespace) -> dict:
     toml = load_toml(args.config) if args.config else {}
-    return resolve(COMPONENT_SECTIONS[args.command], args, toml)
+    cfgs = resolve(COMPONENT_SECTIONS[args.command], args, toml)
+    if args.command in STANDALONE_ROLES:
+        _default_to_client(cfgs["zenoh"], args, toml)
+    return cfgs
+
+
+STANDALONE_ROLES = ("replay", "learner", "actor")
+
+
+def _default_to_client(z, args: argparse.Namespace, toml: dict) -> None:
+    """Standalone roles are clients of a router unless told otherwise (`--mode`, the TOML's or the Zenoh file's mode,
+    or `--listen`: a listener is a peer): a peer would listen on every interface and open direct links that bypass
+    the router's access control."""
+    from common.transport import zenoh_file_sets
+
+    in_toml = "mode" in toml or "mode" in toml.get("zenoh", {})
+    if args.mode is None and not in_toml and not z.listen and not zenoh_file_sets(z.zenoh_config, "mode"):
+        z.mode = "client"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "router":
             from coop.components import run_router
 
-            run_router(cfgs, stop)
+            run_router(cfgs, stop, open_run=args.open_run)
         return 0
     except KeyboardInterrupt:
         return 130

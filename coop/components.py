@@ -9,7 +9,7 @@ from pathlib import Path
 
 from common.config import to_toml
 from common.envs import env_spec, make_env, reward_fn
-from common.transport import ensure_sole, open_session
+from common.transport import ensure_sole, open_session, refuse_open_listeners
 
 
 def _spec_and_reward(cfgs: dict):
@@ -56,6 +56,7 @@ def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
     """The replay server over Zenoh, until a Control 'stop' or `stop`; with snapshots on, a last snapshot at exit."""
     from replay_server.server import ReplayServer
 
+    refuse_open_listeners(cfgs["zenoh"], "the replay server", cfgs["run"].open_run)
     spec, rfn, env = _spec_and_reward(cfgs)
     service, snap = _replay_service(cfgs, spec, rfn, _run_dir(cfgs, run_id))
     try:
@@ -84,6 +85,8 @@ def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
 
 def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool = False) -> None:
     """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly."""
+    if with_replay:
+        refuse_open_listeners(cfgs["zenoh"], "the replay server", cfgs["run"].open_run)
     worker = spec = None
     if cfgs["run"].eval_process and not with_replay:
         # First thing, before torch's import: the evaluation child builds its environment meanwhile, on another core,
@@ -163,11 +166,13 @@ def run_actor(cfgs: dict, run_id: str, stop: threading.Event) -> None:
             actor.close()
 
 
-def run_router(cfgs: dict, stop: threading.Event) -> None:
+def run_router(cfgs: dict, stop: threading.Event, open_run: bool = False) -> None:
+    """A Zenoh router; refuses to listen beyond loopback without authentication unless `open_run`."""
     z = cfgs["zenoh"]
     z.mode = "router"
     if not z.listen and not z.zenoh_config:  # a configuration file says where to listen
         z.listen = ["tcp/0.0.0.0:7447"]
+    refuse_open_listeners(z, "coop router", open_run)
     with open_session(z):
         print(f"[router] listening on {', '.join(z.listen) or 'the endpoints of ' + z.zenoh_config}", flush=True)
         while not stop.wait(0.5):

@@ -20,6 +20,9 @@
 #                   (mutual TLS, access control at the router); then also COOP_LISTEN=tls/0.0.0.0:7447 and
 #                   COOP_ENDPOINT=tls/router:7447 (or tls/10.0.0.5:7447), and certificates in deploy/certs
 #                   whose SAN names that host (deploy/README.md, "Authentication")
+#   COOP_ROUTER_OPEN  --open-run (the default: plain TCP, anyone who reaches the port may join; the router refuses
+#                   to listen beyond loopback without authentication unless told so); with COOP_TLS set it to
+#                   --no-open-run
 #   COOP_DEVICE     learner device: auto, cpu or cuda (GPU: add -f deploy/compose.gpu.yaml)
 #   COOP_IMAGE      the CPU image (built from deploy/docker/Dockerfile)
 #
@@ -58,6 +61,7 @@ services:
       - --no-shared-memory
       - --zenoh-config
       - ${COOP_TLS:+deploy/zenoh/router.json5}
+      - ${COOP_ROUTER_OPEN:---open-run}
     ports:
       - ${COOP_PORT:-7447}:7447
 

@@ -23,13 +23,18 @@ spec:
         - name: router
           image: coop-rl:cpu
           command: ["coop"]
-          args: ["router", "--listen", "$(COOP_LISTEN)", "--no-shared-memory", "--zenoh-config", "$(COOP_ZENOH_CONFIG)"]
+          args: ["router", "--listen", "$(COOP_LISTEN)", "--no-shared-memory", "--zenoh-config", "$(COOP_ZENOH_CONFIG)",
+                 "$(COOP_ROUTER_OPEN)"]
           env:
             - name: COOP_LISTEN
               valueFrom:
                 configMapKeyRef: {name: coop-run, key: COOP_LISTEN}
             - name: COOP_ZENOH_CONFIG
               value: ""
+            # plain TCP without the tls component: an open run, said so (the router refuses it otherwise); the tls
+            # component sets --no-open-run
+            - name: COOP_ROUTER_OPEN
+              value: --open-run
           ports:
             - name: zenoh
               containerPort: 7447

@@ -66,10 +66,12 @@ export OMP_NUM_THREADS=1
 
 # A role's Zenoh configuration when COOP_TLS is set, else nothing ('' = no file).
 zenoh_config() { [[ -n ${COOP_TLS:-} ]] && echo "deploy/zenoh/$1.json5"; }
+# The router refuses to listen beyond loopback without authentication: without COOP_TLS the run is open, said so.
+router_open() { if [[ -n ${COOP_TLS:-} ]]; then echo --no-open-run; else echo --open-run; fi; }
 
 echo "coop.sbatch: run $run_id, run directory $run_dir, router $proto/$head:$port"
 
-coop router --listen "$proto/0.0.0.0:$port" --zenoh-config "$(zenoh_config router)" &
+coop router --listen "$proto/0.0.0.0:$port" --zenoh-config "$(zenoh_config router)" "$(router_open)" &
 router=$!
 # Everything on this node reaches the router on loopback (the TLS certificates' default SAN has 127.0.0.1).
 coop replay --config "$config" --run-id "$run_id" --run-dir "$run_dir" --mode client \

@@ -617,3 +617,43 @@ def test_readme_walks_through_two_machines_and_each_launcher():
     for heading in ("Two machines", "Docker", "Compose", "Kubernetes", "SLURM", "systemd"):
         assert re.search(rf"^#{{2,}} .*{heading}", text, re.M), heading
     assert load_toml(DEPLOY / "fetch_push.toml")  # the recipe every launcher defaults to
+
+
+# ---------------------------------------------------------------------------------------------- secure by default
+
+
+def _router_is_closed_or_said_open(argv: list[str], where: str) -> None:
+    """A router command line as its recipe runs it by default: authenticated (a --zenoh-config file, the recipes'
+    are mutual TLS) or explicitly --open-run; `coop router` refuses anything else (issue 29)."""
+    cfg = argv[argv.index("--zenoh-config") + 1] if "--zenoh-config" in argv else ""
+    assert cfg or "--open-run" in argv, f"{where}: {' '.join(argv)} is neither authenticated nor --open-run"
+    if cfg:
+        assert (REPO / cfg).is_file() and "--open-run" not in argv, where
+
+
+def test_each_recipes_router_is_authenticated_or_explicitly_open_by_default():
+    seen = []
+    compose = _compose()["services"]["router"]
+    argv = [compose_interpolate(str(w)) for w in ["coop", *compose["command"]]]
+    _router_is_closed_or_said_open(argv, "deploy/compose.yaml")
+    seen.append("compose")
+    (container,) = _deployments()["coop-router"]["spec"]["template"]["spec"]["containers"]
+    env = {e["name"]: e.get("value", "VALUE") for e in container["env"]}
+    argv = [re.sub(r"\$\((\w+)\)", lambda m: env[m.group(1)], w) for w in [*container["command"], *container["args"]]]
+    _router_is_closed_or_said_open(argv, "deploy/k8s/router.yaml")
+    patch = (DEPLOY / "k8s" / "tls" / "tls-patch.yaml").read_text()
+    assert "COOP_ROUTER_OPEN" in patch and "--no-open-run" in patch  # the tls component closes it
+    seen.append("k8s")
+    env = _env_file()
+    exec_start = read_unit(DEPLOY / "systemd" / "coop-router.service")["Service"]["ExecStart"]
+    words = shlex.split(re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: env[m.group(1) or m.group(2)], exec_start))
+    _router_is_closed_or_said_open(["coop", *words[words.index("router"):]], "deploy/systemd")
+    seen.append("systemd")
+    sbatch = (DEPLOY / "slurm" / "coop.sbatch").read_text()
+    (line,) = [ln for ln in sbatch.splitlines() if ln.startswith("coop router")]
+    assert '"$(router_open)"' in line
+    out = subprocess.run(["bash", "-c", sbatch.split("\nrouter_open() ", 1)[1].join(["router_open() ", ""]).split("\n")[0]
+                          + "; router_open"], capture_output=True, text=True, env={"PATH": os.environ["PATH"]})
+    assert out.stdout.strip() == "--open-run"  # without COOP_TLS
+    seen.append("slurm")
+    assert seen == ["compose", "k8s", "systemd", "slurm"]

@@ -18,6 +18,8 @@ spec:
           env:
             - name: COOP_ZENOH_CONFIG
               value: deploy/zenoh/router.json5
+            - name: COOP_ROUTER_OPEN
+              value: --no-open-run
           volumeMounts:
             - {name: certs, mountPath: /opt/coop-rl/deploy/certs, readOnly: true}
       volumes:
