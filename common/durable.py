@@ -1,6 +1,7 @@
 """Files that survive a crash: written whole or not at all.
 
-`atomic_write(path, write)` writes into `path.tmp` in the same directory, flushes and fsyncs it, renames it over
+`atomic_write(path, write)` writes into a temporary file of its own beside `path` (`temp_path`: the name, the
+writer's pid and random bits, `.tmp`; two writers never share one), flushes and fsyncs it, renames it over
 `path` (`os.replace`, atomic on POSIX) and fsyncs the directory so the rename itself is on disk. A process killed at
 any point leaves either the old file or the new one, never half of one (at worst a stale `*.tmp`, replaced next time).
 Used for learner checkpoints, replay snapshots, the policy-version lease and the supervisor's state file.
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
@@ -31,12 +33,18 @@ def fsync_dir(path: str | Path) -> None:
         os.close(fd)
 
 
+def temp_path(path: str | Path) -> Path:
+    """A temporary name beside `path`, unique to this writer: ``<name>.<pid>.<random>.tmp``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.{os.getpid()}.{secrets.token_hex(4)}{TMP_SUFFIX}")
+
+
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any], fsync: bool = True) -> Path:
     """Call `write(fh)` on a temporary file beside `path`, then make it `path` atomically; returns `path`.
 
     With `fsync` (the default) the data and the rename are on disk when this returns."""
     path = Path(path)
-    tmp = path.with_name(path.name + TMP_SUFFIX)
+    tmp = temp_path(path)
     try:
         with open(tmp, "wb") as fh:
             write(fh)

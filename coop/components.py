@@ -84,9 +84,17 @@ def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
 
 
 def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool = False) -> None:
-    """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly."""
+    """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly. It holds
+    the run directory's lock (`common.run_lock`) for its life, unless its `coop train` holds it."""
+    from common.run_lock import run_lock_unless_held
+
     if with_replay:
         refuse_open_listeners(cfgs["zenoh"], "the replay server", cfgs["run"].open_run)
+    with run_lock_unless_held(run_dir, "coop learner"):
+        _run_learner(cfgs, run_id, run_dir, stop, with_replay)
+
+
+def _run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool) -> None:
     worker = spec = None
     if cfgs["run"].eval_process and not with_replay:
         # First thing, before torch's import: the evaluation child builds its environment meanwhile, on another core,

@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from common.run_lock import HELD_ENV, RunDirLocked, run_lock
 from common.threads import one_blas_thread
 from common.transport import free_tcp_port, load_zenoh_file
 from common.trust import hub_config, new_passwords, role_config, to_json5, users_file_text, write_private
@@ -174,9 +175,24 @@ def code_version() -> str:
 
 
 def train(cfgs: dict, stop: threading.Event) -> int:
+    """The whole job, holding the run directory's lock (`common.run_lock`) from before its first write until every
+    child has exited; its children run under it (`HELD_ENV`)."""
     run = cfgs["run"]
     run_id = run.run_id or new_run_id()
     run_dir = Path(run.run_dir or os.path.join("runs", run_id))
+    try:
+        with run_lock(run_dir, "coop train"):
+            os.environ[HELD_ENV] = str(run_dir.resolve())
+            try:
+                return _train(cfgs, stop, run, run_id, run_dir)
+            finally:
+                os.environ.pop(HELD_ENV, None)
+    except RunDirLocked as e:
+        print(f"coop train: error: {e}", file=sys.stderr, flush=True)
+        return 2
+
+
+def _train(cfgs: dict, stop: threading.Event, run, run_id: str, run_dir: Path) -> int:
     if (run_dir / "metrics.csv").exists() and not cfgs["learner"].resume:
         print(f"coop train: error: run_dir: {run_dir} already holds a run; pass --resume to continue it or choose "
               "another --run-dir", file=sys.stderr, flush=True)

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.durable import temp_path
 from learner.networks import mlp
 
 FILE_FORMAT = 1
@@ -522,7 +523,7 @@ def save_estimators(
         "models": {name: m.to_dict() for name, m in models.items()},
         "metadata": dict(metadata or {}),
     }
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = temp_path(path)  # unique: two writers of one file never share a temporary one
     torch.save(state, tmp)
     tmp.replace(path)
     return path
