@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import sys
 import threading
 import time
 from collections import deque
@@ -43,6 +44,7 @@ from common.messages import (
     MessageError,
     Stats,
     Weights,
+    incarnation_started_s,
     key_ack,
     key_alive,
     key_alive_all,
@@ -57,7 +59,7 @@ from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
 from common.schedule import describe_change, keys_used, phase_at, settings_at
 from common.transport import via_shared_memory
-from common.validation import actor_ident, check_weights
+from common.validation import MAX_INCARNATION_LEAD_S, actor_ident, check_weights
 
 AUTO_ACTOR_ID_MIN = 1024  # derived ids: [1024, MAX_ACTOR_ID]; 0..1023 are left to explicit ids (`coop train`: 0..N-1)
 LEARNER_GRACE_S = 1.0  # at start, how long to wait for a learner's liveliness token before acting without weights
@@ -107,6 +109,9 @@ class WeightsSlot:
         self.via_shm = 0  # of those received, how many arrived in Zenoh shared memory
         self.holding = threading.Event()  # set when the first weights are adopted
         self.held_at: float | None = None  # time.monotonic() of that moment
+        # How far the newest refused incarnation's start lies past this clock (`incarnation.ahead`): this host's clock
+        # is behind the learner's by about that much (or the incarnation is forged). None: none refused so.
+        self.clock_behind_s: float | None = None
         self.on_sample = guarded(self._on_sample, self.rejections, "weights")
 
     @property
@@ -125,8 +130,14 @@ class WeightsSlot:
         with self._lock:
             latest = self._latest
             if self.spec is not None:
-                check_weights(w, self.spec, None if latest is None else latest.policy_version,
-                              0 if latest is None else latest.incarnation, now_s=self.clock())
+                now = self.clock()
+                try:
+                    check_weights(w, self.spec, None if latest is None else latest.policy_version,
+                                  0 if latest is None else latest.incarnation, now_s=now)
+                except MessageError as e:
+                    if e.reason == "incarnation.ahead":
+                        self._clock_behind(incarnation_started_s(w.incarnation) - now, w.incarnation)
+                    raise
             self.received += 1
             if latest is not None and w.order <= latest.order:
                 self.stale += 1
@@ -139,6 +150,18 @@ class WeightsSlot:
         elif w.incarnation != latest.incarnation and self._log is not None:
             self._log(f"following learner incarnation {w.incarnation} at version {w.policy_version} (was incarnation "
                       f"{latest.incarnation} at version {latest.policy_version})")
+
+    def _clock_behind(self, ahead_s: float, incarnation: int) -> None:
+        """Weights refused because their learner says it starts `ahead_s` past this clock: said once, loudly (an
+        actor on a host whose clock is behind would otherwise act at random for good, seen only as a counter), and
+        kept for the stats (`clock_behind_s`, shown by `coop status`)."""
+        first = self.clock_behind_s is None
+        self.clock_behind_s = round(ahead_s, 1)
+        if first:
+            line = (f"WARNING: refusing the weights of learner incarnation {incarnation}: it says its learner started "
+                    f"{ahead_s:.0f} s after this host's clock (more than {MAX_INCARNATION_LEAD_S:g} s): this host's "
+                    "clock is behind (check NTP) or the weights are forged; acting without them")
+            (self._log or (lambda text: print(f"[actor] {text}", file=sys.stderr, flush=True)))(line)
 
     @property
     def latest(self) -> Weights | None:
@@ -599,6 +622,7 @@ class ActorProcess:
             "start_weights_s": None if self.weights.held_at is None else self.weights.held_at - self._t_start,
             "weights_rejected": self.weights.rejected,
             "weights_stale": self.weights.stale,
+            "clock_behind_s": self.weights.clock_behind_s,
             **self.rejections.stats_values(),
             "weights_via_shm": self.weights.via_shm,
             "flow_waits": self.flow_waits,

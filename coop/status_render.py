@@ -148,6 +148,11 @@ def render(snap: dict[str, Any], ascii_only: bool = False):
         ]
         t_a.add_row(*cells)
     parts = [Text(head, style="bold"), side, t_a]
+    for a in snap["actors"]:  # an actor refusing every learner's weights for its clock (issue 29): say it, not a count
+        behind = finite_or_none(a.get("clock_behind_s"))
+        if behind is not None:
+            parts.append(Text(f"actor {a['ident']}: refuses the learner's weights, whose incarnation starts {behind:.0f} s "
+                              "past its clock: its host's clock is behind (check NTP)", style="bold red"))
     if snap.get("rejections"):
         t_r = Table(title="rejected messages", title_justify="left", box=bx, padding=(0, 1), pad_edge=False)
         for col, just in (("component", "left"), ("message.reason", "left"), ("count", "right")):
