@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from common.envs import EnvSpec
+from common.envs.bounds import EnvBounds
 from common.messages import (
     MAX_ACTOR_ID,
     MAX_POLICY_VERSION,
@@ -57,10 +58,12 @@ def check_episodes(
     max_abs_value: float,
     max_episodes: int | None = None,
     max_policy_version: int | None = None,
+    max_per_message: int | None = None,
 ) -> None:
     """Episodes of this run: its horizon and dimensions; actions within +-max_action (relative tolerance
     ACTION_TOLERANCE); observations and goals within +-max_abs_value; success in [0, 1]; returns within
-    +-max_abs_value * horizon; at most `max_episodes` episodes; policy_version at most `max_policy_version`."""
+    +-max_abs_value * horizon; at most `max_episodes` episodes (what the buffer holds) and at most `max_per_message`
+    (an actor's round: its envs_per_actor); policy_version at most `max_policy_version`."""
     n, t = eps.n, spec.horizon
     _dims(
         {"obs": eps.obs, "achieved_goal": eps.achieved_goal, "desired_goal": eps.desired_goal, "actions": eps.actions},
@@ -73,6 +76,9 @@ def check_episodes(
     )
     if max_episodes is not None and n > max_episodes:
         raise _err("actions", "range", f"{n} episodes in one message, more than the buffer holds ({max_episodes})")
+    if max_per_message is not None and n > max_per_message:
+        raise _err("n", "range", f"{n} episodes in one message; an actor puts one round of at most {max_per_message} "
+                   "(envs_per_actor)")
     _within(eps.actions, spec.max_action * (1 + ACTION_TOLERANCE), "actions", "the action bound")
     for name in ("obs", "achieved_goal", "desired_goal"):
         _within(getattr(eps, name), max_abs_value, name, "max_abs_value")
@@ -83,6 +89,28 @@ def check_episodes(
         raise _err(
             "policy_version", "ahead", f"{eps.policy_version} is newer than the learner's latest ({max_policy_version})"
         )
+
+
+def check_plausible(eps: Episodes, bounds: EnvBounds) -> None:
+    """Episodes the environment could have produced (`common.envs.bounds`): each observation and goal dimension
+    within its own range (``<field>.env_range``); where the env says so, the desired goal constant within each
+    episode (``desired_goal.varies``) and the achieved goal equal to its slice of the observation
+    (``achieved_goal.mismatch``). Call after `check_episodes` (the shapes are the run's)."""
+    for name, lo, hi in (("obs", bounds.obs_lo, bounds.obs_hi), ("achieved_goal", bounds.goal_lo, bounds.goal_hi),
+                         ("desired_goal", bounds.goal_lo, bounds.goal_hi)):
+        a = getattr(eps, name)
+        lo_, hi_ = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+        if a.size and not ((a >= lo_) & (a <= hi_)).all():
+            bad = np.argwhere(~((a >= lo_) & (a <= hi_)))[0]
+            d = int(bad[-1])
+            raise _err(name, "env_range", f"{float(a[tuple(bad)]):.3g} in dimension {d}, outside this env's plausible "
+                       f"[{lo[d]:g}, {hi[d]:g}] (common/envs/bounds.py)")
+    if bounds.goal_constant and eps.desired_goal.size and not (eps.desired_goal == eps.desired_goal[:, :1]).all():
+        raise _err("desired_goal", "varies", "the desired goal changes within an episode; this env's is constant")
+    if bounds.achieved_in_obs is not None and eps.obs.size:
+        a, b = bounds.achieved_in_obs
+        if not np.array_equal(eps.achieved_goal, eps.obs[:, :, a:b]):
+            raise _err("achieved_goal", "mismatch", f"not the observation's [{a}:{b}], which this env's achieved goal is")
 
 
 def check_weights(

@@ -10,7 +10,7 @@ from pathlib import Path
 from common.config import to_toml
 from common.envs import env_spec, make_env, reward_fn
 from common.log import get_logger
-from common.transport import ensure_sole, open_session
+from common.transport import ensure_sole, open_session, refuse_open_listeners
 
 LOG = get_logger("coop")
 
@@ -27,6 +27,7 @@ def _spec_and_reward(cfgs: dict):
 def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
     """The replay service, restored from RUN_DIR/replay/buffer.snapshot when snapshots are on and one exists, with
     its snapshotter (None when snapshots are off)."""
+    from common.envs.bounds import env_bounds
     from common.runfiles import replay_snapshot_path
     from replay_server.service import ReplayService
     from replay_server.snapshot import Snapshotter, snapshot_enabled
@@ -34,7 +35,8 @@ def _replay_service(cfgs: dict, spec, rfn, run_dir: Path):
     rc = cfgs["replay"]
     actor = cfgs.get("actor")  # the run's actors' bound on what they hold (standalone `coop replay`: the default)
     service = ReplayService(spec, rc, rfn, seed=cfgs["run"].seed,
-                            max_held_episodes=None if actor is None else actor.max_held_episodes)
+                            max_held_episodes=None if actor is None else actor.max_held_episodes,
+                            bounds=env_bounds(cfgs["env"].env))
     if not snapshot_enabled(rc.snapshot, cfgs["run"].total_env_steps, rc.snapshot_min_env_steps):
         return service, None
     snap = Snapshotter(service, replay_snapshot_path(run_dir), rc.snapshot_every_s, log=LOG.info)
@@ -50,6 +52,7 @@ def run_replay(cfgs: dict, run_id: str, stop: threading.Event) -> None:
     """The replay server over Zenoh, until a Control 'stop' or `stop`; with snapshots on, a last snapshot at exit."""
     from replay_server.server import ReplayServer
 
+    refuse_open_listeners(cfgs["zenoh"], "the replay server", cfgs["run"].open_run)
     spec, rfn, env = _spec_and_reward(cfgs)
     service, snap = _replay_service(cfgs, spec, rfn, _run_dir(cfgs, run_id))
     try:
@@ -77,7 +80,17 @@ def write_run_config(cfgs: dict, run_dir: Path, run_id: str) -> None:
 
 
 def run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool = False) -> None:
-    """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly."""
+    """The learner; with `with_replay`, the replay server lives in the same process and feeds it directly. It holds
+    the run directory's lock (`common.run_lock`) for its life, unless its `coop train` holds it."""
+    from common.run_lock import run_lock_unless_held
+
+    if with_replay:
+        refuse_open_listeners(cfgs["zenoh"], "the replay server", cfgs["run"].open_run)
+    with run_lock_unless_held(run_dir, "coop learner"):
+        _run_learner(cfgs, run_id, run_dir, stop, with_replay)
+
+
+def _run_learner(cfgs: dict, run_id: str, run_dir: Path, stop: threading.Event, with_replay: bool) -> None:
     worker = spec = None
     if cfgs["run"].eval_process and not with_replay:
         # First thing, before torch's import: the evaluation child builds its environment meanwhile, on another core,
@@ -157,12 +170,14 @@ def run_actor(cfgs: dict, run_id: str, stop: threading.Event) -> None:
             actor.close()
 
 
-def run_router(cfgs: dict, stop: threading.Event) -> None:
+def run_router(cfgs: dict, stop: threading.Event, open_run: bool = False) -> None:
+    """A Zenoh router; refuses to listen beyond loopback without authentication unless `open_run`."""
     z = cfgs["zenoh"]
     z.mode = "router"
     if not z.listen and not z.zenoh_config:  # a configuration file says where to listen
         z.listen = ["tcp/0.0.0.0:7447"]
+    refuse_open_listeners(z, "coop router", open_run)
     with open_session(z):
-        print(f"[router] listening on {', '.join(z.listen) or 'the endpoints of ' + z.zenoh_config}", flush=True)
+        LOG.info(f"[router] listening on {', '.join(z.listen) or 'the endpoints of ' + z.zenoh_config}")
         while not stop.wait(0.5):
             pass
