@@ -14,6 +14,7 @@ from common.threads import one_blas_thread
 one_blas_thread()  # before anything imports numpy (common/threads.py says why)
 
 from common.config import ConfigError, add_config_args, load_toml, resolve  # noqa: E402
+from common.extras import MissingExtra, require  # noqa: E402
 from common.transport import install_stop_handlers  # noqa: E402
 
 COMPONENT_SECTIONS = {
@@ -59,15 +60,29 @@ def _resolve(args: argparse.Namespace) -> dict:
     return resolve(COMPONENT_SECTIONS[args.command], args, toml)
 
 
+def require_extras(command: str, cfgs: dict) -> None:
+    """MissingExtra when this install lacks an extra that `command` with these configs needs (common/extras.py): said
+    here, before any process starts, rather than as a child's traceback."""
+    if command in ("train", "learner"):
+        require("learner")
+    env = cfgs.get("env")
+    if env is not None and env.env.startswith("robosuite:"):
+        require("robosuite")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command not in COMPONENT_SECTIONS:
-        return int(args.func(args) or 0)
+        return int(args.func(args) or 0)  # a tool: coop/tool_flags.py says a missing extra the same way
     try:
         cfgs = _resolve(args)
     except ConfigError as e:
         parser.exit(2, f"coop {args.command}: error: {e}\n")
+    try:
+        require_extras(args.command, cfgs)
+    except MissingExtra as e:
+        parser.exit(2, f"coop {args.command}: {e}\n")
     stop = threading.Event()
     install_stop_handlers(stop)
     if args.command in ("replay", "learner", "actor"):

@@ -106,8 +106,14 @@ def write_frame_strip(path: Path, frames: list, n: int = 5) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from common.extras import require
+
     if args.episodes < 1:
         raise ValueError(f"episodes: must be >= 1, got {args.episodes}")
+    if not args.random:
+        require("learner", "torch")  # checkpoints are torch files (--random needs no torch)
+    if args.video or args.frames:
+        require("tools", "imageio", "imageio_ffmpeg")
     render = bool(args.video or args.frames)
     if render:
         from common.envs.rendering import offscreen_gl_problem, release_gl, rendering_env

@@ -170,8 +170,11 @@ def plot_runs(
 
 
 def run(args: argparse.Namespace) -> int:
+    from common.extras import require
+
     if not args.run_dirs or not args.out:
         raise ValueError("give one RUN_DIR or more and --out FILE.png")
+    require("tools", "matplotlib")
     fig = plot_runs(
         args.run_dirs,
         x=args.x,

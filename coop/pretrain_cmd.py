@@ -110,6 +110,7 @@ def collect(env_id: str, options: dict, episodes: int, workers: int, seed: int, 
 
 def run(args: argparse.Namespace) -> int:
     from common.config import TWO_ARM_ENV_PREFIX, EnvConfig
+    from common.extras import require
 
     if not args.out:
         raise ValueError("out: give --out FILE for the estimator file")
@@ -129,6 +130,10 @@ def run(args: argparse.Namespace) -> int:
     )
     env_cfg.validate()
     options = env_cfg.env_options()
+    require("learner", "torch")
+    require("robosuite")  # checked here: the collecting worker processes would each fail on it
+    if args.from_hdf5:
+        require("tools", "h5py")
 
     import torch
 

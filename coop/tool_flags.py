@@ -13,6 +13,8 @@ import argparse
 import os
 import sys
 
+from common.extras import MissingExtra
+
 
 def register_tool(sub, module) -> None:
     """Add `module`'s subcommand (its `add_parser(sub)`) with `--config FILE`; its `func` runs `module.run`."""
@@ -50,6 +52,8 @@ def _with_config(parser: argparse.ArgumentParser, run):
             return int(run(args) or 0)
         except KeyboardInterrupt:
             return 130
+        except MissingExtra as e:  # common/extras.py: one line, exit 2
+            parser.exit(2, f"{parser.prog}: {e}\n")
         except (ValueError, FileNotFoundError, RuntimeError, TimeoutError) as e:
             if os.environ.get("COOP_DEBUG"):
                 raise

@@ -25,6 +25,9 @@ def make_env(env_id: str, **options: Any):
     """Build a goal environment. Fetch ids take `horizon` and `render_mode`; robosuite ids take the options of
     `common.envs.robosuite.make_robosuite_env`."""
     if env_id.startswith(ROBOSUITE_PREFIX):
+        from common.extras import require
+
+        require("robosuite")  # an extra: the plain install runs Fetch only
         from common.envs.robosuite import make_robosuite_env
 
         return make_robosuite_env(env_id[len(ROBOSUITE_PREFIX) :], **options)
