@@ -1,0 +1,108 @@
+"""The install matrix: the size on disk of a fresh virtual environment per install of coop-rl, the plain install (what
+an actor or replay host needs) against `[all]` (everything a learner host and the tools need), and what each extra
+adds.
+
+Each install is `pip install <a copy of this checkout>[EXTRA]` into its own new venv (not editable; on Python 3.11
+with constraints.txt, the versions docs/ were measured with); its size is `du` of the venv's site-packages (pip and
+setuptools, which every venv has, included). Run ``python -m benchmarks install_sizes`` (every extra) or ``--quick``
+(plain and all only); docs/install.md keeps the output (docs/data/install/).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+NAME = "install_sizes"
+DESCRIPTION = "MB on disk of a fresh venv per install: the plain (actor/replay, torch-free) install against [all]"
+
+REPO = Path(__file__).resolve().parents[1]
+# What a wheel of coop-rl is built from (pyproject.toml's [tool.setuptools.packages.find] and its metadata files).
+SOURCES = ("pyproject.toml", "README.md", "LICENSE", "actors", "learner", "replay_server", "common", "coop", "benchmarks")
+# pip's words when it cannot reach an index or finds nothing there (not a fault of this project's metadata).
+NO_INDEX = ("No matching distribution found", "Could not find a version", "Failed to establish a new connection",
+            "Network is unreachable", "Temporary failure in name resolution")
+INSTALLS = ("", "robosuite", "learner", "tools", "all")
+
+
+class InstallUnavailable(RuntimeError):
+    """No virtual environment can be made here, or pip finds no package index: the machine's limit, not ours."""
+
+
+def copy_sources(dest: Path) -> Path:
+    """A copy of what a wheel is built from, so that builds leave this checkout alone and see no stale build/."""
+    dest.mkdir(parents=True)
+    for name in SOURCES:
+        path = REPO / name
+        if path.is_dir():
+            shutil.copytree(path, dest / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info", "build"))
+        else:
+            shutil.copy2(path, dest / name)
+    return dest
+
+
+def fresh_install(where: Path, extra: str = "", src: Path | None = None, env: dict | None = None) -> Path:
+    """Make a new venv at `where` and `pip install` coop-rl into it (with `extra`, e.g. "all"; "" for the plain
+    install); return the venv's bin/ folder. InstallUnavailable where venvs or the index are missing; RuntimeError
+    with pip's output where the install itself fails."""
+    made = subprocess.run([sys.executable, "-m", "venv", str(where)], capture_output=True, text=True, timeout=300)
+    if made.returncode != 0:
+        raise InstallUnavailable(f"no virtual environment could be made (python -m venv: {made.stderr.strip()[-300:]})")
+    src = src if src is not None else copy_sources(where.parent / f"src-{where.name}")
+    target = f"{src}[{extra}]" if extra else str(src)
+    pins = ["-c", str(REPO / "constraints.txt")] if sys.version_info[:2] == (3, 11) else []  # Python 3.11's versions
+    pip = subprocess.run([str(where / "bin" / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check",
+                          target, *pins], capture_output=True, text=True, timeout=1800, env=env, cwd=where.parent)
+    if pip.returncode != 0:
+        out = pip.stdout + pip.stderr
+        if any(sign in out for sign in NO_INDEX):
+            raise InstallUnavailable(f"pip found no package index for {target}: {out.strip()[-400:]}")
+        raise RuntimeError(f"pip install {target} failed:\n{out[-3000:]}")
+    return where / "bin"
+
+
+def site_packages_mb(bin_dir: Path) -> float:
+    """`du` of the venv's site-packages, in MB (10^6 bytes)."""
+    site = subprocess.run([str(bin_dir / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    kib = int(subprocess.run(["du", "-sk", site], capture_output=True, text=True, check=True).stdout.split()[0])
+    return kib * 1024 / 1e6
+
+
+def distributions(bin_dir: Path) -> dict[str, str]:
+    """{name: version} of what the venv holds, pip and setuptools left out."""
+    out = subprocess.run([str(bin_dir / "python"), "-m", "pip", "list", "--format=freeze", "--disable-pip-version-check"],
+                         capture_output=True, text=True, check=True).stdout
+    pairs = (line.split("==", 1) for line in out.splitlines() if "==" in line)
+    return {name.lower(): version for name, version in pairs if name.lower() not in ("pip", "setuptools")}
+
+
+def run(quick: bool = False) -> dict:
+    installs = ("", "all") if quick else INSTALLS
+    figures: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory(prefix="coop-install-") as tmp:
+        src = copy_sources(Path(tmp) / "src")
+        for extra in installs:
+            label = extra or "plain"
+            t0 = time.monotonic()
+            bin_dir = fresh_install(Path(tmp) / label, extra, src=src)
+            seconds = time.monotonic() - t0
+            figures[label] = {"mb": round(site_packages_mb(bin_dir), 1), "install_s": round(seconds, 1),
+                              "distributions": distributions(bin_dir)}
+            shutil.rmtree(Path(tmp) / label)  # one venv on disk at a time
+    plain = figures["plain"]["distributions"]
+    for label, f in figures.items():
+        added = sorted(set(f["distributions"]) - set(plain))
+        f["adds"] = added if label != "plain" else []
+        print(f"{label:>10}: {f['mb']:7.1f} MB site-packages, {len(f['distributions']):3d} distributions, "
+              f"installed in {f['install_s']:.0f} s" + (f"; adds {len(added)}: {' '.join(added)}" if added else ""))
+    print(f"     plain: {' '.join(sorted(plain))}")
+    return {"value": figures["plain"]["mb"], "baseline": figures["all"]["mb"], "unit": "MB site-packages",
+            "python": f"{sys.version_info.major}.{sys.version_info.minor}",
+            "installs": {k: {"mb": v["mb"], "install_s": v["install_s"], "distributions": len(v["distributions"]),
+                             "adds": v["adds"]} for k, v in figures.items()},
+            "plain_distributions": sorted(plain)}
