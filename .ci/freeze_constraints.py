@@ -19,6 +19,7 @@ from packaging.version import Version
 
 PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
 EXTRAS = ("dev",)
+PROJECT = "coop-rl"
 
 
 def _wanted(req: Requirement, extras: tuple[str, ...]) -> bool:
@@ -54,6 +55,9 @@ def tree(extras: tuple[str, ...]) -> dict[str, str]:
             if not _wanted(req, ex):
                 continue
             key = canonicalize_name(req.name)
+            if key == PROJECT:  # a self-reference ([dev] is coop-rl[all] and the test tools): its extras, not a pin
+                todo.append((None, tuple(sorted(req.extras))))
+                continue
             try:
                 version = metadata.version(req.name)
             except metadata.PackageNotFoundError:

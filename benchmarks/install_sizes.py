@@ -3,9 +3,10 @@ an actor or replay host needs) against `[all]` (everything a learner host and th
 adds.
 
 Each install is `pip install <a copy of this checkout>[EXTRA]` into its own new venv (not editable; on Python 3.11
-with constraints.txt, the versions docs/ were measured with); its size is `du` of the venv's site-packages (pip and
-setuptools, which every venv has, included). Run ``python -m benchmarks install_sizes`` (every extra) or ``--quick``
-(plain and all only); docs/install.md keeps the output (docs/data/install/).
+with constraints.txt, the versions docs/ were measured with); its size is `du` of the venv's site-packages, which
+holds only what the install brought (the venv is made without pip; this interpreter's pip installs into it). Run
+``python -m benchmarks install_sizes`` (every extra) or ``--quick`` (plain and all only); docs/install.md keeps the
+output (docs/data/install/).
 """
 
 from __future__ import annotations
@@ -49,16 +50,22 @@ def fresh_install(where: Path, extra: str = "", src: Path | None = None, env: di
     """Make a new venv at `where` and `pip install` coop-rl into it (with `extra`, e.g. "all"; "" for the plain
     install); return the venv's bin/ folder. InstallUnavailable where venvs or the index are missing; RuntimeError
     with pip's output where the install itself fails."""
-    made = subprocess.run([sys.executable, "-m", "venv", str(where)], capture_output=True, text=True, timeout=300)
+    # Without pip of its own: this interpreter's pip installs into it (`pip --python`, pip >= 22.3), which spares the
+    # venv's ensurepip run (seconds on an idle machine, minutes on a busy one) and keeps pip out of the figures.
+    made = subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(where)], capture_output=True, text=True,
+                          timeout=300)
     if made.returncode != 0:
         raise InstallUnavailable(f"no virtual environment could be made (python -m venv: {made.stderr.strip()[-300:]})")
     src = src if src is not None else copy_sources(where.parent / f"src-{where.name}")
     target = f"{src}[{extra}]" if extra else str(src)
     pins = ["-c", str(REPO / "constraints.txt")] if sys.version_info[:2] == (3, 11) else []  # Python 3.11's versions
-    pip = subprocess.run([str(where / "bin" / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                          target, *pins], capture_output=True, text=True, timeout=1800, env=env, cwd=where.parent)
+    pip = subprocess.run([sys.executable, "-m", "pip", "--python", str(where / "bin" / "python"), "install", "-q",
+                          "--disable-pip-version-check", target, *pins], capture_output=True, text=True, timeout=1800,
+                         env=env, cwd=where.parent)
     if pip.returncode != 0:
         out = pip.stdout + pip.stderr
+        if "No module named pip" in out or "no such option: --python" in out:
+            raise InstallUnavailable(f"this interpreter has no pip >= 22.3 to install into a venv: {out.strip()[-300:]}")
         if any(sign in out for sign in NO_INDEX):
             raise InstallUnavailable(f"pip found no package index for {target}: {out.strip()[-400:]}")
         raise RuntimeError(f"pip install {target} failed:\n{out[-3000:]}")
@@ -74,11 +81,10 @@ def site_packages_mb(bin_dir: Path) -> float:
 
 
 def distributions(bin_dir: Path) -> dict[str, str]:
-    """{name: version} of what the venv holds, pip and setuptools left out."""
-    out = subprocess.run([str(bin_dir / "python"), "-m", "pip", "list", "--format=freeze", "--disable-pip-version-check"],
-                         capture_output=True, text=True, check=True).stdout
-    pairs = (line.split("==", 1) for line in out.splitlines() if "==" in line)
-    return {name.lower(): version for name, version in pairs if name.lower() not in ("pip", "setuptools")}
+    """{name: version} of what the venv holds."""
+    code = "import importlib.metadata as m\nfor d in m.distributions(): print(d.metadata['Name'], d.version)"
+    out = subprocess.run([str(bin_dir / "python"), "-c", code], capture_output=True, text=True, check=True).stdout
+    return dict(line.lower().split(" ", 1) for line in out.splitlines())
 
 
 def run(quick: bool = False) -> dict:
