@@ -1,12 +1,12 @@
-"""The install matrix: the size on disk of a fresh virtual environment per install of coop-rl, the plain install (what
-an actor or replay host needs) against `[all]` (everything a learner host and the tools need), and what each extra
-adds.
+"""The install matrix: the size on disk of a venv with the plain install of coop-rl (what an actor or replay host
+needs, torch-free) against `[all]` (everything a learner host and the tools need), and what each extra adds.
 
-Each install is `pip install <a copy of this checkout>[EXTRA]` into its own new venv (not editable; on Python 3.11
-with constraints.txt, the versions docs/ were measured with); its size is `du` of the venv's site-packages, which
-holds only what the install brought (the venv is made without pip; this interpreter's pip installs into it). Run
-``python -m benchmarks install_sizes`` (every extra) or ``--quick`` (plain and all only); docs/install.md keeps the
-output (docs/data/install/).
+One fresh venv (made without pip; this interpreter's pip installs into it, so its site-packages holds only what the
+installs brought): `pip install <a copy of this checkout>` (not editable; on Python 3.11 with constraints.txt, the
+versions docs/ were measured with), then `[robosuite]`, `[learner]`, `[tools]` on top, one at a time, which ends
+with what `[all]` installs; after each step, `du` of site-packages and the distributions the step added. Run
+``python -m benchmarks install_sizes`` (`--quick`: the plain install, then `[all]` in one step); docs/install.md
+keeps the output (docs/data/install/).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ SOURCES = ("pyproject.toml", "README.md", "LICENSE", "actors", "learner", "repla
 # pip's words when it cannot reach an index or finds nothing there (not a fault of this project's metadata).
 NO_INDEX = ("No matching distribution found", "Could not find a version", "Failed to establish a new connection",
             "Network is unreachable", "Temporary failure in name resolution")
-INSTALLS = ("", "robosuite", "learner", "tools", "all")
+STEPS = ("", "robosuite", "learner", "tools")  # the plain install, then each extra on top: [all] at the end
 
 
 class InstallUnavailable(RuntimeError):
@@ -57,11 +57,17 @@ def fresh_install(where: Path, extra: str = "", src: Path | None = None, env: di
     if made.returncode != 0:
         raise InstallUnavailable(f"no virtual environment could be made (python -m venv: {made.stderr.strip()[-300:]})")
     src = src if src is not None else copy_sources(where.parent / f"src-{where.name}")
+    pip_install(where / "bin", src, extra, env=env)
+    return where / "bin"
+
+
+def pip_install(bin_dir: Path, src: Path, extra: str = "", env: dict | None = None) -> None:
+    """`pip install SRC[EXTRA]` into the venv of `bin_dir` (Python 3.11: with constraints.txt)."""
     target = f"{src}[{extra}]" if extra else str(src)
     pins = ["-c", str(REPO / "constraints.txt")] if sys.version_info[:2] == (3, 11) else []  # Python 3.11's versions
-    pip = subprocess.run([sys.executable, "-m", "pip", "--python", str(where / "bin" / "python"), "install", "-q",
-                          "--disable-pip-version-check", target, *pins], capture_output=True, text=True, timeout=1800,
-                         env=env, cwd=where.parent)
+    pip = subprocess.run([sys.executable, "-m", "pip", "--python", str(bin_dir / "python"), "install", "-q",
+                          "--disable-pip-version-check", target, *pins], capture_output=True, text=True, timeout=3600,
+                         env=env, cwd=src.parent)
     if pip.returncode != 0:
         out = pip.stdout + pip.stderr
         if "No module named pip" in out or "no such option: --python" in out:
@@ -69,7 +75,6 @@ def fresh_install(where: Path, extra: str = "", src: Path | None = None, env: di
         if any(sign in out for sign in NO_INDEX):
             raise InstallUnavailable(f"pip found no package index for {target}: {out.strip()[-400:]}")
         raise RuntimeError(f"pip install {target} failed:\n{out[-3000:]}")
-    return where / "bin"
 
 
 def site_packages_mb(bin_dir: Path) -> float:
@@ -88,27 +93,28 @@ def distributions(bin_dir: Path) -> dict[str, str]:
 
 
 def run(quick: bool = False) -> dict:
-    installs = ("", "all") if quick else INSTALLS
+    # One venv, the extras added one at a time: each step's size and distributions are the cumulative ones, and what an
+    # extra adds is what the step brought beyond the steps before (robosuite, then learner, then tools: [all]).
+    steps = ("", "all") if quick else STEPS
     figures: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="coop-install-") as tmp:
         src = copy_sources(Path(tmp) / "src")
-        for extra in installs:
-            label = extra or "plain"
+        before: dict[str, str] = {}
+        bin_dir = Path(tmp) / "venv" / "bin"
+        for extra in steps:
+            label = f"+{extra}" if extra else "plain"
             t0 = time.monotonic()
-            bin_dir = fresh_install(Path(tmp) / label, extra, src=src)
-            seconds = time.monotonic() - t0
-            figures[label] = {"mb": round(site_packages_mb(bin_dir), 1), "install_s": round(seconds, 1),
-                              "distributions": distributions(bin_dir)}
-            shutil.rmtree(Path(tmp) / label)  # one venv on disk at a time
-    plain = figures["plain"]["distributions"]
-    for label, f in figures.items():
-        added = sorted(set(f["distributions"]) - set(plain))
-        f["adds"] = added if label != "plain" else []
-        print(f"{label:>10}: {f['mb']:7.1f} MB site-packages, {len(f['distributions']):3d} distributions, "
-              f"installed in {f['install_s']:.0f} s" + (f"; adds {len(added)}: {' '.join(added)}" if added else ""))
-    print(f"     plain: {' '.join(sorted(plain))}")
-    return {"value": figures["plain"]["mb"], "baseline": figures["all"]["mb"], "unit": "MB site-packages",
-            "python": f"{sys.version_info.major}.{sys.version_info.minor}",
-            "installs": {k: {"mb": v["mb"], "install_s": v["install_s"], "distributions": len(v["distributions"]),
-                             "adds": v["adds"]} for k, v in figures.items()},
-            "plain_distributions": sorted(plain)}
+            if extra:
+                pip_install(bin_dir, src, extra)
+            else:
+                fresh_install(bin_dir.parent, src=src)
+            dists = distributions(bin_dir)
+            f = figures[label] = {"mb": round(site_packages_mb(bin_dir), 1), "install_s": round(time.monotonic() - t0, 1),
+                                  "distributions": len(dists), "adds": sorted(set(dists) - set(before))}
+            print(f"{label:>10}: {f['mb']:7.1f} MB site-packages, {len(dists):3d} distributions, installed in "
+                  f"{f['install_s']:.0f} s; adds {len(f['adds'])}: {' '.join(f['adds'])}", flush=True)
+            before = dists
+    total = figures[f"+{steps[-1]}"]["mb"]
+    print(f"plain install: {figures['plain']['mb']:.1f} MB, {figures['plain']['mb'] / total:.0%} of [all]'s {total:.1f} MB")
+    return {"value": figures["plain"]["mb"], "baseline": total, "unit": "MB site-packages",
+            "python": f"{sys.version_info.major}.{sys.version_info.minor}", "steps": figures}

@@ -39,6 +39,21 @@ def _actor_only_venv(tmp: Path) -> Path:
         pytest.skip(str(e))
 
 
+def _finish(procs: dict[str, subprocess.Popen], timeout: float) -> dict[str, str]:
+    """Each process's output once all have exited; past `timeout` seconds, kill them all and fail with their tails."""
+    deadline = time.monotonic() + timeout
+    outs: dict[str, str] = {}
+    for name, p in procs.items():
+        try:
+            outs[name] = p.communicate(timeout=max(1.0, deadline - time.monotonic()))[0]
+        except subprocess.TimeoutExpired:
+            for q in procs.values():
+                q.kill()
+            tails = "\n".join(f"--- {n}:\n{(outs.get(n) or q.communicate()[0] or '')[-2000:]}" for n, q in procs.items())
+            raise AssertionError(f"{name} still running after {timeout:.0f} s:\n{tails}") from None
+    return outs
+
+
 # On an idle 2-core machine the whole test takes about 2 minutes (docs/install.md); pip and the learner's start slow
 # down most when the machine is busy, hence the margin over pytest's default 600 s.
 @pytest.mark.timeout(1200)
@@ -67,18 +82,18 @@ def test_actor_only_install_contributes_episodes(tmp_path):
     run_dir = tmp_path / "run"
     common = ["--run-id", "actoronly", "--env", "FetchReach-v4"]
     full_env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-    # the full install (this interpreter) hosts the learner and the replay server; the venv's actor is the only one
+    # the full install (this interpreter) hosts the learner and the replay server; the venv's actor is the only one.
+    # The actor waits for them as long as the run may take to start on a busy machine (its default gives up at 120 s).
     learner = subprocess.Popen(
         [sys.executable, "-m", "coop", "learner", "--with-replay", *common, "--run-dir", str(run_dir), "--listen", ep,
          "--total-env-steps", str(BUDGET), "--eval-every", str(10 * BUDGET), "--eval-episodes", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=full_env)
-    actor = subprocess.Popen([str(bin_dir / "coop"), "actor", *common, "--connect", ep], stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
+    actor = subprocess.Popen([str(bin_dir / "coop"), "actor", *common, "--connect", ep, "--start-timeout-s", "600"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp_path)
     procs = {"learner": learner, "actor": actor}
     try:
-        outs = {}
-        for name, p in procs.items():  # the learner's stop message ends the actor
-            outs[name] = p.communicate(timeout=300)[0]
+        outs = _finish(procs, timeout=600)  # the learner's stop message ends the actor
+        for name, p in procs.items():
             assert p.returncode == 0, f"{name} exited {p.returncode}:\n{outs[name][-3000:]}"
         last = final_row(run_dir)
         # every env step and episode the learner counted came from the torch-free actor, the run's only one
