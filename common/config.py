@@ -1,8 +1,10 @@
 """One dataclass config per component, read from CLI flags and a TOML file (flags win).
 
-Every field becomes a flag (``total_env_steps`` -> ``--total-env-steps``) whose ``--help`` is the field's ``help``
-metadata. A TOML file may hold the same keys either flat or under a table named after the component
-(``[learner]``, ``[replay]``, ...); an unknown key or a value of the wrong type is an error that names the field.
+Every field becomes a flag (``total_env_steps`` -> ``--total-env-steps``; prefixed with its section's name where two
+sections share the field's name: ``--actor-stats-every-s``) whose ``--help`` is the field's ``help`` metadata. A TOML
+file holds each key under its component's table (``[learner]``, ``[replay]``, ...), or outside every table when one
+component alone has it; an unknown key, a key under another component's table or a value of the wrong type is an
+error that names the field (and the table).
 """
 
 from __future__ import annotations
@@ -706,13 +708,13 @@ def resolve(sections: list[str], args: argparse.Namespace | None = None, toml: d
         cfg = cls(**values)
         cfg.validate()
         out[sec] = cfg
-    _derive_request_limits(out, by_sec["learner"])
+    _derive_request_limits(out, by_sec)
     _validate_across(out)
     return out
 
 
 GRASP_START_ENVS = ("robosuite:Lift", "robosuite:TwoArmLift", "FetchPickAndPlace-v4")  # envs with a scripted grasped start
-def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None:  # flat: the TOML's [learner] keys
+def _derive_request_limits(cfgs: dict[str, Any], by_sec: dict[str, dict[str, Any]]) -> None:
     """The replay server's per-request limits left at 0 come from the run's learner config (its section when resolved
     here, else the TOML's keys, else the defaults): the learner's requests are the only ones it has to serve."""
     rc = cfgs.get("replay")
@@ -724,7 +726,8 @@ def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None: 
     def learner(name: str) -> int:
         if lc is not None:
             return getattr(lc, name)
-        return _coerce(name, flat[name], int) if name in flat else getattr(defaults, name)
+        given = by_sec["learner"]
+        return _coerce(name, given[name], int) if name in given else getattr(defaults, name)
 
     if rc.max_batch_size == 0:
         rc.max_batch_size = learner("batch_size")
@@ -733,7 +736,8 @@ def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None: 
     if rc.max_pending_requests == 0:
         rc.max_pending_requests = 2 * learner("prefetch")
     if rc.norm_rows_kept == -1:
-        source = lc.normalizer_source if lc is not None else flat.get("normalizer_source", defaults.normalizer_source)
+        source = (lc.normalizer_source if lc is not None
+                  else by_sec["learner"].get("normalizer_source", defaults.normalizer_source))
         rc.norm_rows_kept = NORM_ROWS_KEPT if source == "episodes" else 0
     ac = cfgs.get("actor")
     actor_defaults = ActorConfig()
@@ -741,7 +745,8 @@ def _derive_request_limits(cfgs: dict[str, Any], flat: dict[str, Any]) -> None: 
     def actor(name: str) -> int:
         if ac is not None:
             return getattr(ac, name)
-        return _coerce(name, flat[name], int) if name in flat else getattr(actor_defaults, name)
+        given = by_sec["actor"]
+        return _coerce(name, given[name], int) if name in given else getattr(actor_defaults, name)
 
     if rc.max_episodes_per_message == 0:  # what the run's actors put per message: one round
         rc.max_episodes_per_message = actor("envs_per_actor")
