@@ -56,6 +56,13 @@ def set_level(name: str) -> None:
     os.environ[ENV] = name.lower()
 
 
+def add_log_level(parser) -> None:
+    """The `--log-level` flag of every `coop` command (an argparse parser)."""
+    parser.add_argument("--log-level", choices=LEVELS, default=None,
+                        help="Lines shown: debug, info (the default, or $COOP_LOG_LEVEL), warning, error; `coop train` "
+                             "hands it to its children.")
+
+
 def get_logger(role: str) -> logging.Logger:
     _root()
     return logging.getLogger(f"coop.{role}")

@@ -15,7 +15,7 @@ one_blas_thread()  # before anything imports numpy (common/threads.py says why)
 
 from common.config import ConfigError, add_config_args, load_toml, resolve  # noqa: E402
 from common.extras import MissingExtra, require  # noqa: E402
-from common.log import LEVELS, set_level  # noqa: E402
+from common.log import add_log_level, set_level  # noqa: E402
 from common.transport import install_stop_handlers  # noqa: E402
 
 COMPONENT_SECTIONS = {
@@ -51,12 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
         add_config_args(p, sections)
     _add_tool_parsers(sub)
     return parser
-
-
-def add_log_level(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--log-level", choices=LEVELS, default=None,
-                   help="Lines shown: debug, info (the default, or $COOP_LOG_LEVEL), warning, error; `coop train` "
-                        "hands it to its children.")
 
 
 def _apply_log_level(args: argparse.Namespace) -> None:

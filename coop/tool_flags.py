@@ -20,7 +20,7 @@ def register_tool(sub, module) -> None:
     """Add `module`'s subcommand (its `add_parser(sub)`) with `--config FILE`; its `func` runs `module.run`."""
     parser = module.add_parser(sub)
     parser.add_argument("--config", help="TOML file with any of the flags above (flags override it).")
-    from coop.cli import add_log_level
+    from common.log import add_log_level
 
     add_log_level(parser)
     _mark_defaults(parser)

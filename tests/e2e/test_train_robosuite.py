@@ -10,8 +10,8 @@ from common.compat import tomllib
 from common.envs import make_env
 from common.evaluation import run_episodes
 from common.policy import NumpyPolicy
-from learner.learner import weights_from_checkpoint
 from learner.metrics import read_metrics
+from learner.policy_files import weights_from_checkpoint
 from tests.e2e.helpers import coop, final_row, processes_mentioning
 
 
