@@ -257,10 +257,12 @@ def prefilled_service(
     capacity: int | None = None,
     max_batch_size: int | None = None,
     spec_and_reward: tuple | None = None,
+    actor_env_steps_per_s: float | None = None,
 ):
     """A ReplayService of `env_id`'s spec holding `transitions` synthetic transitions (same seed, same content).
     `max_batch_size`: the largest request it serves (default: the default learner's batch_size, 256);
-    `spec_and_reward`: `env_spec_and_reward(env_id)` when the caller already has it (else an environment is made)."""
+    `spec_and_reward`: `env_spec_and_reward(env_id)` when the caller already has it (else an environment is made);
+    `actor_env_steps_per_s`: each actor id's share (ReplayConfig's; 0: no per-actor bucket)."""
     from replay_server.service import ReplayService
 
     cfgs = default_cfgs(env_id, seed)
@@ -270,6 +272,8 @@ def prefilled_service(
         rcfg.capacity = capacity
     if max_batch_size is not None:
         rcfg.max_batch_size = max_batch_size
+    if actor_env_steps_per_s is not None:
+        rcfg.actor_env_steps_per_s = actor_env_steps_per_s
     spec, rfn = spec_and_reward or env_spec_and_reward(env_id)
     service = ReplayService(spec, rcfg, rfn, seed=seed)
     rng = np.random.default_rng(seed)

@@ -139,7 +139,9 @@ def scale_server_child(zcfg, run_id: str, env_id: str, prefill: int, max_batch_s
     # The environment stays alive for its reward function (HER relabelling), as in `coop replay`.
     spec_and_reward = env_spec_and_reward(env_id)
     rss_env = proc_memory_kib(os.getpid())[0]
-    service = prefilled_service(env_id, prefill, 0, 0.0, None, max_batch_size, spec_and_reward)
+    # No per-actor bucket (ReplayConfig.actor_env_steps_per_s 0): the benchmark asks what the server itself can take,
+    # and its unpaced producers send far beyond one honest actor's share on purpose.
+    service = prefilled_service(env_id, prefill, 0, 0.0, None, max_batch_size, spec_and_reward, actor_env_steps_per_s=0.0)
     b = service.buffer
     for a in (b.obs, b.achieved_goal, b.desired_goal, b.actions):
         a[b.n_episodes :] = 0.0  # fault in the slots the prefill left untouched, as a long run's full buffer
