@@ -273,8 +273,10 @@ def test_learner_without_a_replay_server_gives_up_after_replay_wait_s(tmp_path):
 
     run_dir = tmp_path / "run"
     t0 = time.monotonic()
-    out = coop("learner", "--run-id", "alone", "--env", "FetchReach-v4", "--run-dir", str(run_dir), "--connect",
-               f"tcp/127.0.0.1:{free_tcp_port()}", "--replay-wait-s", "3", timeout=120, check=False)
+    # A peer (a standalone learner is a client unless told otherwise, and a client without a router cannot start):
+    # the endpoint it connects to stays empty, so no replay server ever appears.
+    out = coop("learner", "--run-id", "alone", "--env", "FetchReach-v4", "--run-dir", str(run_dir), "--mode", "peer",
+               "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--replay-wait-s", "3", timeout=120, check=False)
     assert out.returncode == 1, out.stdout + out.stderr
     # it said at once that it waits, for how long, and why it gave up
     assert "[learner] waiting for a replay server of run 'alone': no replay server alive yet (waiting up to 3 s, " \
