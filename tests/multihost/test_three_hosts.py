@@ -176,7 +176,9 @@ def run(netns_possible, tmp_path_factory):
         cluster = Cluster(hosts, tmp_path_factory.mktemp("multihost"), RUN_ID)
         cluster.write_config(CONFIG)
         ep = cluster.endpoint
-        cluster.coop("router", "a", "router", "--listen", ep)
+        # --open-run: an unauthenticated listener beyond loopback is refused by default; these namespaces reach
+        # nothing but each other (tests/multihost/netns.py)
+        cluster.coop("router", "a", "router", "--listen", ep, "--open-run")
         cluster.start("observer", "a", [sys.executable, "-m", "tests.multihost.observer", "--run-id", RUN_ID,
                                         "--connect", ep, "--out", str(cluster.observed_path)])
         cluster.coop("replay", "a", "replay", "--connect", ep)
