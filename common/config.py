@@ -721,37 +721,27 @@ def _derive_request_limits(cfgs: dict[str, Any], by_sec: dict[str, dict[str, Any
     if rc is None:
         return
     lc = cfgs.get("learner")
-    defaults = LearnerConfig()
 
-    def learner(name: str) -> int:
-        if lc is not None:
-            return getattr(lc, name)
-        given = by_sec["learner"]
-        return _coerce(name, given[name], int) if name in given else getattr(defaults, name)
+    def run_value(sec: str, name: str, kind: type = int):
+        """A field of the run's `sec` config: as resolved here, else the TOML's key, else the default."""
+        if cfgs.get(sec) is not None:
+            return getattr(cfgs[sec], name)
+        given = by_sec[sec]
+        return _coerce(name, given[name], kind) if name in given else getattr(SECTIONS[sec](), name)
 
     if rc.max_batch_size == 0:
-        rc.max_batch_size = learner("batch_size")
+        rc.max_batch_size = run_value("learner", "batch_size")
     if rc.max_batches_per_request == 0:
         rc.max_batches_per_request = rc.batches_per_reply
     if rc.max_pending_requests == 0:
-        rc.max_pending_requests = 2 * learner("prefetch")
+        rc.max_pending_requests = 2 * run_value("learner", "prefetch")
     if rc.norm_rows_kept == -1:
-        source = (lc.normalizer_source if lc is not None
-                  else by_sec["learner"].get("normalizer_source", defaults.normalizer_source))
-        rc.norm_rows_kept = NORM_ROWS_KEPT if source == "episodes" else 0
-    ac = cfgs.get("actor")
-    actor_defaults = ActorConfig()
-
-    def actor(name: str) -> int:
-        if ac is not None:
-            return getattr(ac, name)
-        given = by_sec["actor"]
-        return _coerce(name, given[name], int) if name in given else getattr(actor_defaults, name)
-
+        episodes = run_value("learner", "normalizer_source", str) == "episodes"
+        rc.norm_rows_kept = NORM_ROWS_KEPT if episodes else 0
     if rc.max_episodes_per_message == 0:  # what the run's actors put per message: one round
-        rc.max_episodes_per_message = actor("envs_per_actor")
+        rc.max_episodes_per_message = run_value("actor", "envs_per_actor")
     if rc.actor_burst_episodes == 0:  # what one may send at once: its hold, after a replay server came back
-        rc.actor_burst_episodes = actor("max_held_episodes") + 2 * actor("envs_per_actor")
+        rc.actor_burst_episodes = run_value("actor", "max_held_episodes") + 2 * run_value("actor", "envs_per_actor")
     if lc is not None and lc.batch_size > rc.max_batch_size:
         raise ConfigError(
             f"max_batch_size: {rc.max_batch_size} is below batch_size {lc.batch_size}: the replay server would refuse "
