@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -18,6 +19,15 @@ from common.transport import free_tcp_port, open_session
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(400)
+
+
+def _listening(endpoint: str) -> bool:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            return True
+    except OSError:
+        return False
 
 
 def test_a_late_actor_holds_current_weights_before_its_first_episode(tmp_path):
@@ -45,11 +55,13 @@ def test_a_late_actor_holds_current_weights_before_its_first_episode(tmp_path):
 
     try:
         start("replay", "replay", *common, "--listen", ep)
-        start("learner", "learner", *common, "--connect", ep)
-        start("actor0", "actor", *common, "--connect", ep, "--actor-id", "0")  # feeds the learner
+        wait_until(lambda: _listening(ep), timeout=60, interval=0.05, what="the replay server listening")
+        # the watcher subscribes before actor 0 starts, so the first episode it records for actor 0 is actor 0's first
         with open_session(ZenohConfig(connect=[ep])) as watcher:
             subs = [watcher.declare_subscriber(key_stats("late", "learner"), on_stats),
                     watcher.declare_subscriber(key_episodes("late"), on_episodes)]
+            start("learner", "learner", *common, "--connect", ep)
+            start("actor0", "actor", *common, "--connect", ep, "--actor-id", "0")  # feeds the learner
             wait_until(lambda: learner_version[0] >= 3, timeout=240, interval=0.2, what="the learner training")
             t0 = time.monotonic()
             start("late", "actor", *common, "--connect", ep)  # no --actor-id: it derives one
