@@ -40,20 +40,19 @@ def once_statistics(arrays: dict[str, np.ndarray], replay_k: int, clip_obs: floa
 
 
 def table(run_dir: Path) -> list[dict]:
-    import torch
-
     from common.compat import tomllib
     from common.normalizer import Normalizer
+    from learner.checkpoints import load_plain, to_numpy
     from replay_server.snapshot import read_snapshot
 
     cfg = tomllib.loads((run_dir / "config.toml").read_text())
     lc, rc = cfg.get("learner", {}), cfg.get("replay", {})
     clip_obs, eps, replay_k = lc.get("clip_obs", 200.0), lc.get("norm_eps", 0.01), rc.get("replay_k", 4)
     _, arrays = read_snapshot(run_dir / "replay" / "buffer.snapshot")
-    state = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    state = load_plain(run_dir / "checkpoints" / "latest.pt")  # weights_only=True: a checkpoint from elsewhere runs no code
     run_o, run_g = Normalizer(arrays["obs"].shape[-1], eps), Normalizer(arrays["desired_goal"].shape[-1], eps)
-    run_o.load_state_dict(state["o_norm"])
-    run_g.load_state_dict(state["g_norm"])
+    run_o.load_state_dict(to_numpy(state["o_norm"]))
+    run_g.load_state_dict(to_numpy(state["g_norm"]))
     once_o, once_g = once_statistics(arrays, replay_k, clip_obs, eps)
     e, t = arrays["desired_goal"].shape[:2]
     newest = arrays["obs"][-max(1, e // 10) :, :t].reshape(-1, arrays["obs"].shape[-1])
@@ -63,8 +62,8 @@ def table(run_dir: Path) -> list[dict]:
              "newest_std": float(newest_std[i])} for i, n in enumerate(names)]
     rows += [{"feature": f"goal[{i}]", "run_std": float(run_g.std[i]), "once_std": float(once_g.std[i]),
               "newest_std": float("nan")} for i in range(len(run_g.std))]
-    print(f"{run_dir}: {e} episodes stored ({e * t} transitions); the normaliser's count is {state['o_norm']['count']} "
-          f"({state['o_norm']['count'] / (e * t):.1f} per stored transition) at {state.get('updates')} updates")
+    print(f"{run_dir}: {e} episodes stored ({e * t} transitions); the normaliser's count is {float(state['o_norm']['count']):.0f} "
+          f"({float(state['o_norm']['count']) / (e * t):.1f} per stored transition) at {state.get('updates')} updates")
     return rows
 
 
