@@ -9,7 +9,16 @@
 # in step. The dev extras cost little and let `docker run --rm --entrypoint python coop-rl:cpu -m pytest -q
 # tests/unit` check an image where it will run. Python 3.11 is what the project is developed and tested with.
 # Dockerfile.cuda beside this file is the same with a CUDA build of torch, for the learner.
-FROM python:3.11-slim
+#
+# A second, torch-free target for the hosts that step simulators or hold the buffer (README, "Install"; docs/install.md):
+#
+#   docker build -f deploy/docker/Dockerfile --target actor -t coop-rl:actor .            # Fetch actors, replay, router
+#   docker build -f deploy/docker/Dockerfile --target actor --build-arg COOP_EXTRAS=robosuite -t coop-rl:actor .
+#
+# It is the plain install (`pip install -e .`, or with COOP_EXTRAS the extras named, e.g. robosuite), without torch,
+# TensorBoard or the tools: about a tenth of the full install's size (docs/install.md). `coop learner` and `coop eval`
+# in it stop with a one-line message naming the missing extra. The last stage (the full image) is the default target.
+FROM python:3.11-slim AS base
 
 ENV DEBIAN_FRONTEND=noninteractive \
     PIP_NO_CACHE_DIR=1 \
@@ -23,27 +32,43 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libosmesa6 libgl1 \
     && rm -rf /var/lib/apt/lists/*
 
+# The image's user and the run directories' volume, shared by both targets: an unprivileged user; /runs is where run
+# directories go (a volume: compose.yaml, k8s/pvc.yaml; a fresh named volume mounted there starts with this
+# ownership), and runs/ points there (below, once the repository is in), so the default run directory runs/<run-id>
+# lands in it too.
+RUN useradd --create-home --uid 1000 coop && mkdir -p /runs && chown coop:coop /runs
+EXPOSE 7447
+ENTRYPOINT ["coop"]
+CMD ["--help"]
+
+# ---------------------------------------------------------------------------------------------- actor: torch-free
+FROM base AS actor
+ARG COOP_EXTRAS=""
+# The repository itself (the recipes deploy/*.toml and Zenoh configurations deploy/zenoh/*.json5 name paths
+# relative to it, so the image runs from it: WORKDIR). .dockerignore keeps runs/, certificates and caches out.
+WORKDIR /opt/coop-rl
+COPY . .
+RUN pip install -e ".${COOP_EXTRAS:+[$COOP_EXTRAS]}" \
+    && coop --help >/dev/null \
+    && python -c "import mujoco, zenoh, importlib.util as u; assert u.find_spec('torch') is None" \
+    && ln -s /runs runs
+USER 1000:1000
+VOLUME ["/runs"]
+
+# ---------------------------------------------------------------------------------------------- full (default)
+FROM base AS full
 # torch first, in a layer of its own (it changes far less often than the project). Its CPU build: a plain
 # `pip install torch` on Linux x86_64 takes the CUDA one (several GB of CUDA libraries no CPU role uses).
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install --index-url "${TORCH_INDEX_URL}" torch==2.13.0 \
     && python -c "import torch; assert torch.version.cuda is None, torch.version.cuda"
 
-# The repository itself (the recipes deploy/*.toml and Zenoh configurations deploy/zenoh/*.json5 name paths
-# relative to it, so the image runs from it: WORKDIR). .dockerignore keeps runs/, certificates and caches out.
+# The repository, as in the actor target.
 WORKDIR /opt/coop-rl
 COPY . .
 RUN pip install -e ".[dev]" \
     && coop --help >/dev/null \
-    && python -c "import mujoco, robosuite, zenoh; mujoco.GLContext(64, 64).make_current()"
-
-# An unprivileged user; /runs is where run directories go (a volume: compose.yaml, k8s/pvc.yaml; a fresh named
-# volume mounted there starts with this ownership), and runs/ points there, so the default run directory
-# runs/<run-id> lands in it too.
-RUN useradd --create-home --uid 1000 coop && mkdir -p /runs && chown coop:coop /runs && ln -s /runs runs
+    && python -c "import mujoco, robosuite, zenoh; mujoco.GLContext(64, 64).make_current()" \
+    && ln -s /runs runs
 USER 1000:1000
 VOLUME ["/runs"]
-EXPOSE 7447
-
-ENTRYPOINT ["coop"]
-CMD ["--help"]

@@ -497,6 +497,40 @@ def _apt_packages(lines: list[str]) -> set[str]:
     return pkgs
 
 
+def _stages(dockerfile: Path) -> dict[str, list[str]]:
+    """Each build stage's instruction lines (comments dropped, continuations joined), by its `AS` name."""
+    stages: dict[str, list[str]] = {}
+    name = ""
+    for line in _joined_lines(dockerfile):
+        if line.lstrip().startswith("#") or not line.strip():
+            continue
+        m = re.match(r"FROM \S+(?: AS (\w+))?", line)
+        if m:
+            name = m.group(1) or f"stage{len(stages)}"
+            stages[name] = []
+        stages[name].append(line)
+    return stages
+
+
+def test_the_cpu_images_actor_target_is_torch_free():
+    """`--target actor`: the plain install (an extra at most from those a simulator host needs) and no torch; the full
+    image stays the default (last) target."""
+    stages = _stages(DEPLOY / "docker" / "Dockerfile")
+    assert list(stages)[-1] == "full" and "actor" in stages
+    actor = stages["actor"]
+    assert actor[0] == "FROM base AS actor" and stages["full"][0] == "FROM base AS full"
+    pip = [line for line in actor if "pip install" in line]
+    assert len(pip) == 1 and "torch" not in " ".join(actor).replace("find_spec('torch') is None", "")
+    assert re.search(r'pip install -e "\.\$\{COOP_EXTRAS:\+\[\$COOP_EXTRAS\]\}"', pip[0]), pip[0]
+    (arg,) = [line for line in actor if line.startswith("ARG COOP_EXTRAS")]
+    assert arg == 'ARG COOP_EXTRAS=""'  # the plain install unless a build asks for an extra
+    assert "find_spec('torch') is None" in pip[0]  # the build fails if any dependency pulled torch in
+    # each target runs as the unprivileged user, from the repository, with the run volume
+    for target in ("actor", "full"):
+        lines = stages[target]
+        assert "USER 1000:1000" in lines and 'VOLUME ["/runs"]' in lines and f"WORKDIR {IMAGE_ROOT}" in lines, target
+
+
 @pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
 def test_dockerfile_installs_what_the_readme_and_ci_install(dockerfile):
     torch_pin, extras = _readme_install()
