@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 ROLES = ("replay", "learner", "actor", "status")
+DEPLOYED_ROLES = ("router", *ROLES)  # the roles `coop credentials` makes a directory for (the router is the hub)
 
 # (flow, message kinds, key expressions under coop/<run>) allowed to each role, as seen by the hub.
 _LIVE = ["declare_liveliness_subscriber", "liveliness_query"]
@@ -219,3 +220,43 @@ def deploy_files(cert_dir: str = "deploy/certs", router: str = "localhost:7447")
 def write_deploy_files(out_dir: str) -> None:
     for name, text in deploy_files().items():
         (Path(out_dir) / name).write_text(text)
+
+
+def tls_files(role_dir: str, role: str) -> tuple[str, str, str]:
+    """(CA certificate, certificate, private key) of `role` in its directory as `coop credentials` writes it."""
+    return f"{role_dir}/ca.crt", f"{role_dir}/{role}.crt", f"{role_dir}/{role}.key"
+
+
+def credential_configs(run_id: str, passwords: dict[str, str], listen: list[str], connect: list[str],
+                       role_dirs: dict[str, str], tls: bool = False) -> dict[str, dict[str, Any]]:
+    """The Zenoh configuration of each deployed role (`DEPLOYED_ROLES`) of run `run_id` ('*': any run), as `coop
+    credentials` writes them: the router listens at `listen`, admits the users of its users file
+    (`role_dirs["router"]/users.txt`, one per role of `ROLES`) and enforces the run's access control; every other role
+    is its client at `connect` with its own password only. With `tls`, mutual TLS as well: each role presents its own
+    certificate (common name = role) and trusts the run's CA only; `role_dirs[role]` is where that role's process
+    finds its files (`tls_files`)."""
+    rdir = role_dirs["router"]
+    router: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        # The router only accepts: it needs the users file, no user/password of its own.
+        "transport": {"auth": {"usrpwd": {"dictionary_file": f"{rdir}/users.txt"}}},
+        "access_control": access_control(run_id),
+    }
+    out = {"router": router}
+    for role in ROLES:
+        out[role] = role_config(role, passwords[role], connect)
+    if tls:
+        ca, cert, key = tls_files(rdir, "router")
+        router["transport"]["link"] = {"tls": {
+            "root_ca_certificate": ca, "listen_certificate": cert, "listen_private_key": key,
+            "connect_certificate": cert, "connect_private_key": key, "enable_mtls": True, "verify_name_on_connect": True,
+        }}
+        for role in ROLES:
+            ca, cert, key = tls_files(role_dirs[role], role)
+            out[role]["transport"]["link"] = {"tls": {
+                "root_ca_certificate": ca, "connect_certificate": cert, "connect_private_key": key,
+                "enable_mtls": True, "verify_name_on_connect": True,
+            }}
+    return out

@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "router":
             p.add_argument("--open-run", action=argparse.BooleanOptionalAction, default=False,
                            help="Listen beyond loopback without authentication (anyone who reaches it may join). "
-                           "Default: refuse to start so, unless --zenoh-config authenticates (deploy/zenoh/).")
+                           "Default: refuse to start so, unless --zenoh-config authenticates (`coop credentials`).")
         add_config_args(p, sections)
     _add_tool_parsers(sub)
     return parser
@@ -61,10 +61,10 @@ def _apply_log_level(args: argparse.Namespace) -> None:
 
 
 def _add_tool_parsers(sub) -> None:
-    from coop import eval_cmd, plot_cmd, pretrain_cmd, status_cmd
+    from coop import credentials_cmd, eval_cmd, plot_cmd, pretrain_cmd, status_cmd
     from coop.tool_flags import register_tool
 
-    for module in (eval_cmd, status_cmd, plot_cmd, pretrain_cmd):
+    for module in (eval_cmd, status_cmd, plot_cmd, pretrain_cmd, credentials_cmd):
         register_tool(sub, module)
 
 
