@@ -45,12 +45,14 @@ spec:
             - name: COOP_ENDPOINT
               valueFrom:
                 configMapKeyRef: {name: coop-run, key: COOP_ENDPOINT}
+            # the role's file in its own Secret (below); the open component (open/) sets it empty
             - name: COOP_ZENOH_CONFIG
-              value: ""
+              value: /run/secrets/coop-rl/actor.json5
             - name: OMP_NUM_THREADS
               value: "1"
           volumeMounts:
             - {name: recipe, mountPath: /etc/coop-rl, readOnly: true}
+            - {name: credentials, mountPath: /run/secrets/coop-rl, readOnly: true}
           resources:
             requests: {cpu: "1", memory: 1Gi}
             limits: {memory: 2Gi}
@@ -58,3 +60,9 @@ spec:
         - name: recipe
           configMap:
             name: coop-recipe
+        # this role's credentials only (`coop credentials`, then one Secret per role: deploy/README.md, "Kubernetes")
+        - name: credentials
+          secret:
+            secretName: coop-credentials-actor
+            defaultMode: 0440
+            optional: true  # absent for an open run (open/); otherwise coop says the file is missing

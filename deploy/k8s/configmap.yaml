@@ -1,7 +1,8 @@
 # The run: its id (every key is namespaced by it; the run directory is /runs/<id> on the PVCs), its endpoints
 # and its recipe.
-# A new run: change COOP_RUN_ID (and the recipe), then `kubectl apply -k deploy/k8s` and restart the workloads
-# (`kubectl rollout restart deployment -l app.kubernetes.io/part-of=coop-rl`).
+# A new run: change COOP_RUN_ID (and the recipe), make its credentials (`coop credentials --run-id NEW ...` and the
+# Secrets coop-credentials-ROLE again, kustomization.yaml), then `kubectl apply -k deploy/k8s` and restart the
+# workloads (`kubectl rollout restart deployment -l app.kubernetes.io/part-of=coop-rl`).
 # recipe.toml is deploy/fetch_push.toml (tests/unit/test_deploy.py keeps them equal); another recipe:
 #   kubectl create configmap coop-recipe --from-file=recipe.toml=deploy/robosuite_lift.toml --dry-run=client -o yaml | kubectl apply -f -
 apiVersion: v1

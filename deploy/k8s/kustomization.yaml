@@ -6,8 +6,16 @@
 #   kubectl apply -k deploy/k8s                        # `kubectl kustomize deploy/k8s` shows what it applies
 #   kubectl scale deployment/coop-actor --replicas=16   # the actor count
 #
-# The learner on a GPU (gpu/: nvidia.com/gpu) and mutual TLS with access control (tls/) are components: uncomment
-# them at the end.
+# Authenticated by default: each component mounts its own role's Secret coop-credentials-ROLE (its Zenoh file,
+# with TLS its key pair), made from `coop credentials` (deploy/README.md, "Kubernetes"):
+#   coop credentials --run-id push1 --out deploy/credentials --mount /run/secrets/coop-rl --router-host coop-router
+#   for role in router replay learner actor; do
+#     kubectl create secret generic coop-credentials-$role --from-file=deploy/credentials/$role
+#   done
+# The run id is coop-run's COOP_RUN_ID (configmap.yaml): the router's access control admits that run only.
+#
+# The learner on a GPU (gpu/: nvidia.com/gpu), mutual TLS (tls/: credentials made with --tls) and an open run
+# without credentials (open/: the router's --open-run, asked for by name) are components: uncomment them at the end.
 #
 # Images: build deploy/docker/Dockerfile (coop-rl:cpu) and Dockerfile.cuda (coop-rl:cuda), push them to a registry
 # your nodes pull from, and give that name here (images:, below: newName only, so that both tags keep theirs).
@@ -30,3 +38,4 @@ resources:
 # components:
 #   - gpu
 #   - tls
+#   - open

@@ -55,11 +55,13 @@ spec:
                 configMapKeyRef: {name: coop-run, key: COOP_ENDPOINT}
             - name: COOP_DEVICE
               value: auto
+            # the role's file in its own Secret (below); the open component (open/) sets it empty
             - name: COOP_ZENOH_CONFIG
-              value: ""
+              value: /run/secrets/coop-rl/learner.json5
           volumeMounts:
             - {name: recipe, mountPath: /etc/coop-rl, readOnly: true}
             - {name: runs, mountPath: /runs}
+            - {name: credentials, mountPath: /run/secrets/coop-rl, readOnly: true}
           resources:
             requests: {cpu: "2", memory: 4Gi}
       volumes:
@@ -69,3 +71,9 @@ spec:
         - name: runs
           persistentVolumeClaim:
             claimName: coop-runs
+        # this role's credentials only (`coop credentials`, then one Secret per role: deploy/README.md, "Kubernetes")
+        - name: credentials
+          secret:
+            secretName: coop-credentials-learner
+            defaultMode: 0440
+            optional: true  # absent for an open run (open/); otherwise coop says the file is missing

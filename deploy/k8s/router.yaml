@@ -29,12 +29,14 @@ spec:
             - name: COOP_LISTEN
               valueFrom:
                 configMapKeyRef: {name: coop-run, key: COOP_LISTEN}
+            # the role's file in its own Secret (below); the open component (open/) sets it empty
             - name: COOP_ZENOH_CONFIG
-              value: ""
-            # plain TCP without the tls component: an open run, said so (the router refuses it otherwise); the tls
-            # component sets --no-open-run
+              value: /run/secrets/coop-rl/router.json5
+            # authenticated (its credentials above); the open component (open/) sets --open-run
             - name: COOP_ROUTER_OPEN
-              value: --open-run
+              value: --no-open-run
+          volumeMounts:
+            - {name: credentials, mountPath: /run/secrets/coop-rl, readOnly: true}
           ports:
             - name: zenoh
               containerPort: 7447
@@ -44,6 +46,13 @@ spec:
             periodSeconds: 5
           resources:
             requests: {cpu: 500m, memory: 256Mi}
+      volumes:
+        # this role's credentials only (`coop credentials`, then one Secret per role: deploy/README.md, "Kubernetes")
+        - name: credentials
+          secret:
+            secretName: coop-credentials-router
+            defaultMode: 0440
+            optional: true  # absent for an open run (open/); otherwise coop says the file is missing
 ---
 apiVersion: v1
 kind: Service

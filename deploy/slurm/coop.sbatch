@@ -12,10 +12,19 @@
 # Settings (environment of sbatch, which passes it on; defaults in the script below): COOP_RUN_ID (default
 # slurm-JOBID), COOP_CONFIG (a recipe, deploy/*.toml), COOP_RUN_DIR (default runs/RUN_ID, under the submit
 # directory), COOP_PORT (7447), COOP_HEAD (the address the actors reach component 0's node at; default its
-# hostname -- set it to the address of a faster network, e.g. an IPoIB one), COOP_DEVICE (cuda),
-# COOP_TLS (set it for mutual TLS and the router's access control, deploy/zenoh/*.json5: the certificates'
-# SAN must then name COOP_HEAD, e.g. COOP_TLS_SAN=DNS:localhost,IP:127.0.0.1,DNS:gpu001,DNS:gpu002 for a
-# partition of two GPU nodes; deploy/README.md, "Authentication").
+# hostname -- set it to the address of a faster network, e.g. an IPoIB one), COOP_DEVICE (cuda).
+#
+# Authenticated by default: at job start the script makes the run's credentials with `coop credentials` in
+# RUN_DIR/credentials/ (owner-only; one directory per role, the router's users file and a password per role, new
+# for every start of the job) and gives each component its own role's file. COOP_CREDENTIALS_TLS=1 adds mutual TLS
+# to them (a CA whose key is discarded, a key pair per role; the router's certificate names COOP_HEAD and
+# 127.0.0.1). The run directory is on shared storage, so the actors' nodes read their role's directory from there:
+# the job's user is the only one who can. Instead of these:
+#   COOP_TLS=1       mutual TLS with fixed certificates, deploy/zenoh/*.json5 and deploy/certs: their SAN must
+#                    name COOP_HEAD, e.g. COOP_TLS_SAN=DNS:localhost,IP:127.0.0.1,DNS:gpu001,DNS:gpu002
+#                    deploy/make_test_ca.sh deploy/certs for a partition of two GPU nodes (deploy/README.md,
+#                    "Authentication")
+#   COOP_OPEN_RUN=1  an open run: no credentials, the router's --open-run (anyone who reaches the port may join).
 #
 # Sizing:
 # - Actors: the second component's task count is the actor count (--nodes x --ntasks-per-node), one core each
@@ -61,15 +70,28 @@ run_dir=${COOP_RUN_DIR:-runs/$run_id}
 port=${COOP_PORT:-7447}
 head=${COOP_HEAD:-$(hostname)}
 proto=tcp
-[[ -n ${COOP_TLS:-} ]] && proto=tls
+[[ -n ${COOP_TLS:-}${COOP_CREDENTIALS_TLS:-} ]] && proto=tls
+credentials=$run_dir/credentials
 export OMP_NUM_THREADS=1
 
-# A role's Zenoh configuration when COOP_TLS is set, else nothing ('' = no file).
-zenoh_config() { [[ -n ${COOP_TLS:-} ]] && echo "deploy/zenoh/$1.json5"; }
-# The router refuses to listen beyond loopback without authentication: without COOP_TLS the run is open, said so.
-router_open() { if [[ -n ${COOP_TLS:-} ]]; then echo --no-open-run; else echo --open-run; fi; }
+# A role's Zenoh configuration: the fixed TLS files with COOP_TLS, none for an open run ('' = no file), else its
+# own file of the run's credentials.
+zenoh_config() {
+  if [[ -n ${COOP_TLS:-} ]]; then echo "deploy/zenoh/$1.json5"
+  elif [[ -z ${COOP_OPEN_RUN:-} ]]; then echo "$credentials/$1/$1.json5"; fi
+}
+# The router refuses to listen beyond loopback without authentication: an open run says so.
+router_open() { if [[ -n ${COOP_OPEN_RUN:-} && -z ${COOP_TLS:-} ]]; then echo --open-run; else echo --no-open-run; fi; }
+# The run's credentials, new at every start of the job (a requeued job restarts every component).
+make_credentials() {
+  [[ -n ${COOP_TLS:-}${COOP_OPEN_RUN:-} ]] && return 0
+  mkdir -p "$run_dir" &&
+    coop credentials --run-id "$run_id" --out "$credentials" --force --router-host "$head" --router-host 127.0.0.1 \
+      --listen "$proto/0.0.0.0:$port" --connect "$proto/$head:$port" ${COOP_CREDENTIALS_TLS:+--tls} >/dev/null
+}
 
 echo "coop.sbatch: run $run_id, run directory $run_dir, router $proto/$head:$port"
+make_credentials || { echo "coop.sbatch: coop credentials failed" >&2; exit 1; }
 
 coop router --listen "$proto/0.0.0.0:$port" --zenoh-config "$(zenoh_config router)" "$(router_open)" &
 router=$!

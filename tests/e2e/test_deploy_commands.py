@@ -1,6 +1,8 @@
 """The command lines of deploy/compose.yaml, run as real processes on loopback (no Docker): a router, the replay server,
-the learner through deploy/learner.sh and an actor, all clients of the router, finish a small run. What the
-containers add (images, volumes, the compose network) is not exercised; the commands they run are."""
+the learner through deploy/learner.sh and an actor, all clients of the router, each with its own role's file of
+`coop credentials` (as the README makes them, with the container's mount point moved to each role's directory here),
+finish a small run. What the containers add (images, volumes, the compose network) is not exercised; the commands
+they run are."""
 
 from __future__ import annotations
 
@@ -11,20 +13,22 @@ import sys
 
 from common.transport import free_tcp_port
 from tests.e2e.helpers import final_row, processes_mentioning
-from tests.unit.test_deploy import IMAGE_ROOT, REPO, _compose, compose_interpolate
+from tests.unit.test_deploy import IMAGE_ROOT, MOUNT, REPO, _compose, compose_interpolate
 
 SMALL = ["--env", "FetchReach-v4", "--total-env-steps", "1200", "--eval-every", "1000", "--eval-episodes", "5"]
 
 
-def _service_argv(name: str, port: int, runs: str) -> list[str]:
+def _service_argv(name: str, port: int, runs: str, credentials: str) -> list[str]:
     """The service's entrypoint + command with the compose defaults, moved onto this machine: the router on a free
-    loopback port, the run directory under `runs`, the repository where the image has it."""
+    loopback port, the run directory under `runs`, the repository where the image has it, the role's credentials
+    directory (the container's mount point) in `credentials`."""
     svc = _compose()["services"][name]
     words = [compose_interpolate(str(w)) for w in [*svc.get("entrypoint", ["coop"]), *svc["command"]]]
     out = []
     for w in words:
         w = w.replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}").replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
         w = w.replace("/runs/", runs + "/").replace(IMAGE_ROOT + "/", str(REPO) + "/")
+        w = w.replace(MOUNT + "/", f"{credentials}/{name}/")
         out.append(w)
     if out[0] == "coop":
         out[:1] = [sys.executable, "-m", "coop"]
@@ -38,10 +42,15 @@ def test_compose_commands_run_a_job_through_the_router(tmp_path):
     wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} -m coop "$@"\n')
     wrapper.chmod(0o755)
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", COOP=str(wrapper))
+    credentials = str(tmp_path / "credentials")
+    subprocess.run([sys.executable, "-m", "coop", "credentials", "--run-id", "run1", "--out", credentials, "--router-host",
+                    "router"], check=True, capture_output=True, env=env, timeout=120)
     procs: dict[str, subprocess.Popen] = {}
     try:
         for name in ("router", "learner", "actor", "replay"):
-            procs[name] = subprocess.Popen(_service_argv(name, port, runs), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            argv = _service_argv(name, port, runs, credentials)
+            assert argv[argv.index("--zenoh-config") + 1] == f"{credentials}/{name}/{name}.json5"
+            procs[name] = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                            text=True, env=env, cwd=REPO)
         outs = {}
         for name in ("learner", "replay", "actor"):  # the learner's stop message ends the other two

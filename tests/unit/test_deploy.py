@@ -12,6 +12,7 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -167,15 +168,17 @@ def compose_interpolate(value: str) -> str:
     return re.sub(r"\$\{(\w+)(?:(:?[-+?])([^}]*))?\}", one, value)
 
 
-def _compose() -> dict:
-    return yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+def _compose(name: str = "compose.yaml") -> dict:
+    return yaml.safe_load((DEPLOY / name).read_text())
 
 
-def compose_commands() -> dict[str, list[str]]:
-    """Each compose service's full command line (its entrypoint, the image's `coop` by default, then its command)."""
+def compose_commands(file: str = "compose.yaml") -> dict[str, list[str]]:
+    """Each compose service's full command line (its entrypoint, the image's `coop` by default, then its command);
+    an override file's services take the base's entrypoint."""
+    base = _compose()["services"]
     out = {}
-    for name, svc in _compose()["services"].items():
-        entry = svc.get("entrypoint", ["coop"])
+    for name, svc in _compose(file)["services"].items():
+        entry = svc.get("entrypoint", base[name].get("entrypoint", ["coop"]))
         words = [compose_interpolate(str(w)) for w in [*entry, *svc["command"]]]
         out[name] = as_coop_argv(words)
     return out
@@ -242,6 +245,7 @@ def all_commands() -> list[tuple[str, list[str], bool]]:
     text (commands_in_text)."""
     out: list[tuple[str, list[str], bool]] = []
     out += [(f"deploy/compose.yaml service {k}", v, True) for k, v in compose_commands().items()]
+    out += [(f"deploy/compose.open.yaml service {k}", v, True) for k, v in compose_commands("compose.open.yaml").items()]
     out += [(f"deploy/k8s deployment {k}", v, True) for k, v in k8s_commands().items()]
     out += [(f"deploy/systemd/{k}", v, True) for k, v in unit_commands().items()]
     out += [("deploy/systemd/coop.env", v, False) for v in env_file_commands()]
@@ -407,7 +411,7 @@ def test_k8s_references_resolve():
     assert {m["mountPath"] for m in c["volumeMounts"]} >= {"/runs", "/etc/coop-rl"}
     kustomization = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
     assert sorted(kustomization["resources"]) == sorted(p.name for p in (DEPLOY / "k8s").glob("*.yaml") if p.name != "kustomization.yaml")
-    for component in ("gpu", "tls"):
+    for component in ("gpu", "tls", "open"):
         comp = yaml.safe_load((DEPLOY / "k8s" / component / "kustomization.yaml").read_text())
         assert comp["kind"] == "Component"
         for patch in comp["patches"]:
@@ -429,13 +433,16 @@ def test_k8s_gpu_and_tls_components():
     (c,) = patch["spec"]["template"]["spec"]["containers"]
     assert c["resources"]["limits"]["nvidia.com/gpu"] == 1 and c["image"].endswith(":cuda")
     assert {e["name"]: e["value"] for e in c["env"]}["COOP_DEVICE"] == "cuda"
-    tls = {(d["kind"], d["metadata"]["name"]): d for d in _load_yaml_docs(DEPLOY / "k8s" / "tls" / "tls-patch.yaml")}
-    assert tls[("ConfigMap", "coop-run")]["data"]["COOP_ENDPOINT"].startswith("tls/")
+    (tls,) = _load_yaml_docs(DEPLOY / "k8s" / "tls" / "tls-patch.yaml")  # the credentials carry TLS: endpoints only
+    assert (tls["kind"], tls["metadata"]["name"]) == ("ConfigMap", "coop-run")
+    assert tls["data"] == {"COOP_LISTEN": "tls/0.0.0.0:7447", "COOP_ENDPOINT": "tls/coop-router:7447"}
+    opened = {d["metadata"]["name"]: d for d in _load_yaml_docs(DEPLOY / "k8s" / "open" / "open-patch.yaml")}
+    assert set(opened) == {f"coop-{r}" for r in ROLES}
     for role in ROLES:
-        (c,) = tls[("Deployment", f"coop-{role}")]["spec"]["template"]["spec"]["containers"]
-        zenoh_config = {e["name"]: e["value"] for e in c["env"]}["COOP_ZENOH_CONFIG"]
-        assert (REPO / zenoh_config).is_file() and zenoh_config.endswith(f"/{role}.json5")
-        assert {m["mountPath"] for m in c["volumeMounts"]} == {f"{IMAGE_ROOT}/deploy/certs"}
+        (c,) = opened[f"coop-{role}"]["spec"]["template"]["spec"]["containers"]
+        env = {e["name"]: e["value"] for e in c["env"]}
+        assert env["COOP_ZENOH_CONFIG"] == "" and env.get("COOP_ROUTER_OPEN", "--open-run") == "--open-run"
+    assert "COOP_ROUTER_OPEN" in {e["name"] for e in opened["coop-router"]["spec"]["template"]["spec"]["containers"][0]["env"]}
 
 
 def test_a_missing_tool_skips_and_under_its_switch_fails(monkeypatch, tmp_path):
@@ -466,7 +473,7 @@ def test_kustomize_renders_the_base_and_its_components(tmp_path):
     learner = deps["coop-learner"]["spec"]["template"]["spec"]
     assert learner["containers"][0]["resources"]["limits"]["nvidia.com/gpu"] == 1
     assert learner["containers"][0]["image"] == "coop-rl:cuda"
-    assert {v["name"] for v in learner["volumes"]} == {"certs", "recipe", "runs"}  # merged, not replaced
+    assert {v["name"] for v in learner["volumes"]} == {"credentials", "recipe", "runs"}  # merged, not replaced
     assert deps["coop-actor"]["spec"]["template"]["spec"]["containers"][0]["image"] == "coop-rl:cpu"
 
 
@@ -526,7 +533,7 @@ def test_the_cpu_image_takes_a_cpu_torch_and_the_cuda_image_a_cuda_one():
 
 def test_dockerignore_keeps_secrets_and_runs_out_of_the_image():
     ignored = {line.strip().rstrip("/") for line in (REPO / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")}
-    assert {".git", "runs", "deploy/certs"} <= ignored
+    assert {".git", "runs", "deploy/certs", "deploy/credentials"} <= ignored
     # and nothing the build needs
     assert not ignored & {"pyproject.toml", "README.md", "deploy", "coop", "common"}
 
@@ -635,40 +642,153 @@ def test_readme_walks_through_two_machines_and_each_launcher():
 
 
 # ---------------------------------------------------------------------------------------------- secure by default
+# Each recipe starts authenticated by default (issue 29): every component runs with its own role's file of `coop
+# credentials` and sees no other role's (a container or pod mounts its role's directory only; a systemd unit cannot
+# read the others'); an open run is there only where asked for by name.
+
+MOUNT = "/run/secrets/coop-rl"  # where a compose service or a pod sees its role's credentials directory
+SYSTEMD_CREDENTIALS = "/etc/coop-rl/credentials"  # coop.env's `coop credentials --out`
 
 
-def _router_is_closed_or_said_open(argv: list[str], where: str) -> None:
-    """A router command line as its recipe runs it by default: authenticated (a --zenoh-config file, the recipes'
-    are mutual TLS) or explicitly --open-run; `coop router` refuses anything else (issue 29)."""
-    cfg = argv[argv.index("--zenoh-config") + 1] if "--zenoh-config" in argv else ""
-    assert cfg or "--open-run" in argv, f"{where}: {' '.join(argv)} is neither authenticated nor --open-run"
-    if cfg:
-        assert (REPO / cfg).is_file() and "--open-run" not in argv, where
+@pytest.fixture(scope="module")
+def credentials(tmp_path_factory) -> Path:
+    """`coop credentials` as the README makes them for compose and Kubernetes (without --tls: the same layout)."""
+    from coop.cli import main
+
+    out = tmp_path_factory.mktemp("deploy") / "credentials"
+    assert main(["credentials", "--run-id", "push1", "--out", str(out), "--mount", MOUNT, "--router-host", "router"]) == 0
+    return out
 
 
-def test_each_recipes_router_is_authenticated_or_explicitly_open_by_default():
-    seen = []
-    compose = _compose()["services"]["router"]
-    argv = [compose_interpolate(str(w)) for w in ["coop", *compose["command"]]]
-    _router_is_closed_or_said_open(argv, "deploy/compose.yaml")
-    seen.append("compose")
-    (container,) = _deployments()["coop-router"]["spec"]["template"]["spec"]["containers"]
-    env = {e["name"]: e.get("value", "VALUE") for e in container["env"]}
-    argv = [re.sub(r"\$\((\w+)\)", lambda m: env[m.group(1)], w) for w in [*container["command"], *container["args"]]]
-    _router_is_closed_or_said_open(argv, "deploy/k8s/router.yaml")
-    patch = (DEPLOY / "k8s" / "tls" / "tls-patch.yaml").read_text()
-    assert "COOP_ROUTER_OPEN" in patch and "--no-open-run" in patch  # the tls component closes it
-    seen.append("k8s")
+def compose_mounts(service: dict) -> dict[str, str]:
+    """A compose service's bind mounts and volumes as {container path: source}, with compose's defaults."""
+    out = {}
+    for v in service.get("volumes", []):
+        source, target = compose_interpolate(v).split(":")[:2]
+        out[target] = source
+    return out
+
+
+def k8s_mounts(deployment: dict) -> dict[str, str]:
+    """A Deployment's container mounts as {container path: 'secret:NAME' | 'configMap:NAME' | 'claim:NAME'}."""
+    spec = deployment["spec"]["template"]["spec"]
+    volumes = {v["name"]: v for v in spec["volumes"]}
+    (c,) = spec["containers"]
+    out = {}
+    for m in c["volumeMounts"]:
+        v = volumes[m["name"]]
+        kind = next(k for k in ("secret", "configMap", "persistentVolumeClaim") if k in v)
+        name = v[kind].get("secretName") or v[kind].get("name") or v[kind].get("claimName")
+        out[m["mountPath"]] = f"{kind}:{name}"
+    return out
+
+
+def _assert_authenticated(argv: list[str], role: str, host_file: Path, where: str) -> None:
+    """`argv` (a component's command line as its recipe runs it) uses its role's file, found on the host at
+    `host_file`, says no --open-run, and for the router, authenticates who connects."""
+    from common.config import ZenohConfig
+    from common.transport import unauthenticated_listeners, zenoh_config
+
+    assert "--open-run" not in argv, f"{where}: {shlex.join(argv)}"
+    assert host_file.is_file(), f"{where}: {host_file} is not a file of `coop credentials`"
+    assert host_file.parent.name == role and host_file.name == f"{role}.json5", where
+    if role == "router":
+        listen = [argv[argv.index("--listen") + 1]] if "--listen" in argv else []
+        cfg = zenoh_config(ZenohConfig(zenoh_config=str(host_file), listen=listen, mode="router"))
+        assert unauthenticated_listeners(cfg) == [], f"{where}: the router would admit anyone"
+
+
+def test_compose_starts_authenticated_each_service_mounting_its_own_role_only(credentials):
+    services, cmds = _compose()["services"], compose_commands()
+    assert set(services) == set(ROLES)
+    for role, svc in services.items():
+        argv = cmds[role]
+        path = argv[argv.index("--zenoh-config") + 1]
+        mounts = compose_mounts(svc)
+        creds = {t: src for t, src in mounts.items() if "credentials" in src}
+        assert creds == {MOUNT: f"./credentials/{role}"}, f"compose {role}: {svc.get('volumes')}"  # its own only
+        assert path == f"{MOUNT}/{role}.json5"
+        _assert_authenticated(argv, role, credentials / role / f"{role}.json5", f"deploy/compose.yaml {role}")
+    # the open override, asked for by name: the same commands less the credentials, the router's --open-run
+    opened = compose_commands("compose.open.yaml")
+    for role, argv in cmds.items():
+        i = argv.index("--zenoh-config")
+        assert opened[role] == argv[:i] + argv[i + 2 :] + (["--open-run"] if role == "router" else []), role
+
+
+def test_k8s_starts_authenticated_each_pod_mounting_its_own_roles_secret_only(credentials):
+    deployments = _deployments()
+    configmaps = {d["metadata"]["name"]: d["data"] for d in _base_docs() if d["kind"] == "ConfigMap"}
+    secrets_seen = set()
+    for role in ROLES:
+        dep = deployments[f"coop-{role}"]
+        (c,) = dep["spec"]["template"]["spec"]["containers"]
+        env = {e["name"]: e["value"] if "value" in e else configmaps[e["valueFrom"]["configMapKeyRef"]["name"]][
+            e["valueFrom"]["configMapKeyRef"]["key"]] for e in c["env"]}
+        argv = as_coop_argv([re.sub(r"\$\((\w+)\)", lambda m, env=env: env[m.group(1)], w) for w in [*c["command"], *c["args"]]])
+        mounts = k8s_mounts(dep)
+        secrets_mounted = {t: v for t, v in mounts.items() if v.startswith("secret:")}
+        assert secrets_mounted == {MOUNT: f"secret:coop-credentials-{role}"}, f"k8s {role}: {mounts}"
+        secrets_seen.add(secrets_mounted[MOUNT])
+        assert argv[argv.index("--zenoh-config") + 1] == f"{MOUNT}/{role}.json5"
+        # the Secret is made from that role's directory (kustomization.yaml and the README say how): its files
+        _assert_authenticated(argv, role, credentials / role / f"{role}.json5", f"deploy/k8s/{role}.yaml")
+        if role == "router":
+            assert env["COOP_ROUTER_OPEN"] == "--no-open-run"
+    assert len(secrets_seen) == len(ROLES)
+    line = "kubectl create secret generic coop-credentials-$role --from-file=deploy/credentials/$role"
+    for text in ((DEPLOY / "README.md").read_text(), (DEPLOY / "k8s" / "kustomization.yaml").read_text()):
+        assert line in text and "--mount " + MOUNT in text
+
+
+def test_systemd_starts_authenticated_each_unit_reading_its_own_role_only(credentials):
     env = _env_file()
-    exec_start = read_unit(DEPLOY / "systemd" / "coop-router.service")["Service"]["ExecStart"]
-    words = shlex.split(re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: env[m.group(1) or m.group(2)], exec_start))
-    _router_is_closed_or_said_open(["coop", *words[words.index("router"):]], "deploy/systemd")
-    seen.append("systemd")
-    sbatch = (DEPLOY / "slurm" / "coop.sbatch").read_text()
-    (line,) = [ln for ln in sbatch.splitlines() if ln.startswith("coop router")]
-    assert '"$(router_open)"' in line
-    out = subprocess.run(["bash", "-c", sbatch.split("\nrouter_open() ", 1)[1].join(["router_open() ", ""]).split("\n")[0]
-                          + "; router_open"], capture_output=True, text=True, env={"PATH": os.environ["PATH"]})
-    assert out.stdout.strip() == "--open-run"  # without COOP_TLS
-    seen.append("slurm")
-    assert seen == ["compose", "k8s", "systemd", "slurm"]
+    cmds = unit_commands()
+    dirs = ("router", "replay", "learner", "actor", "status", "ca-private")
+    for path in UNITS:
+        service = read_unit(path)["Service"]
+        exec_start = service["ExecStart"]
+        words = shlex.split(re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: env[m.group(1) or m.group(2)], exec_start))
+        role = cmds[path.name][1]
+        argv = as_coop_argv(words[words.index(role) - 1 :] if os.path.basename(words[0]) == "coop" else words)
+        file = argv[argv.index("--zenoh-config") + 1]
+        assert file == f"{SYSTEMD_CREDENTIALS}/{role}/{role}.json5", path.name
+        _assert_authenticated(argv, role, credentials / role / f"{role}.json5", f"deploy/systemd/{path.name}")
+        hidden = set(service["InaccessiblePaths"].split())
+        assert hidden == {f"-{SYSTEMD_CREDENTIALS}/{d}" for d in dirs if d != role}, path.name
+
+
+def _sbatch_setup(tmp_path: Path, **env: str) -> list[str]:
+    """The sbatch script's setup (up to its first component), run with a real `coop` on PATH; what it then gives
+    each role (zenoh_config ROLE) and the router (router_open), one per line."""
+    text = (DEPLOY / "slurm" / "coop.sbatch").read_text()
+    setup = text[: text.index("\ncoop router ")]
+    setup += "\nfor r in router replay learner actor; do echo \"$(zenoh_config $r)\"; done; router_open\n"
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(parents=True, exist_ok=True)
+    (bin_dir / "coop").write_text(f'#!/bin/sh\nexec {sys.executable} -m coop "$@"\n')
+    (bin_dir / "coop").chmod(0o755)
+    base = {"PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_SUBMIT_DIR": str(REPO), "COOP_HEAD": "gpu001",
+            "COOP_RUN_ID": "lift1", "COOP_RUN_DIR": str(tmp_path / "run"), "PYTHONPATH": os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run(["bash", "-c", setup], capture_output=True, text=True, env={**base, **env}, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[1:]  # after the script's own first line
+
+
+def test_slurm_starts_authenticated_with_credentials_made_in_the_run_directory(tmp_path):
+    import stat
+
+    out = _sbatch_setup(tmp_path)
+    creds = tmp_path / "run" / "credentials"
+    assert out == [str(creds / r / f"{r}.json5") for r in ROLES] + ["--no-open-run"]
+    for p in [creds, *creds.rglob("*")]:
+        assert stat.S_IMODE(p.stat().st_mode) == (0o700 if p.is_dir() else 0o600), p
+    for role in ROLES:
+        _assert_authenticated(["coop", role, "--listen", "tcp/0.0.0.0:7447"], role, creds / role / f"{role}.json5", "sbatch")
+    router = (creds / "router" / "router.json5").read_text()
+    assert '"coop/lift1/episodes"' in router  # the run's own access control
+    assert "tcp/gpu001:7447" in (creds / "actor" / "actor.json5").read_text()  # where the actors' nodes reach it
+    # the fixed TLS files (COOP_TLS, with deploy/make_test_ca.sh's certificates) as before; an open run, said so
+    assert _sbatch_setup(tmp_path / "t", COOP_TLS="1") == [f"deploy/zenoh/{r}.json5" for r in ROLES] + ["--no-open-run"]
+    assert not (tmp_path / "t" / "run").exists()
+    assert _sbatch_setup(tmp_path / "o", COOP_OPEN_RUN="1") == [""] * len(ROLES) + ["--open-run"]

@@ -1,9 +1,11 @@
-# Mutual TLS and the router's access control (deploy/zenoh/*.json5, deploy/README.md "Authentication"): every
-# component gets its role's Zenoh configuration and the certificates from the Secret coop-certs, mounted where
-# those files look for them (deploy/certs/ under the image's working directory). The certificates' SAN must name
-# the router as the components reach it, coop-router (and any outside address):
-#   COOP_TLS_SAN=DNS:localhost,IP:127.0.0.1,DNS:coop-router deploy/make_test_ca.sh deploy/certs
-#   kubectl create secret generic coop-certs --from-file=deploy/certs
+# Mutual TLS as well as passwords (deploy/README.md "Authentication"): the router listens on tls/ and every component
+# reaches it on tls/coop-router:7447. Each role's Secret then holds, beside its Zenoh file, the run's CA certificate
+# and that role's own key pair; only the router's certificate is valid for server authentication, for the names
+# given to --router-host:
+#   coop credentials --run-id push1 --out deploy/credentials --tls --mount /run/secrets/coop-rl --router-host coop-router
+#   for role in router replay learner actor; do
+#     kubectl create secret generic coop-credentials-$role --from-file=deploy/credentials/$role
+#   done
 # Turn it on in ../kustomization.yaml (components:).
 apiVersion: kustomize.config.k8s.io/v1alpha1
 kind: Component
