@@ -4,7 +4,8 @@
 #
 #   COOP_RUN_ID=push1 docker compose -f deploy/compose.yaml -f deploy/compose.open.yaml up --scale actor=4
 #
-# tests/unit/test_deploy.py keeps these commands equal to compose.yaml's less their credentials.
+# The base's credentials mounts stay (Docker creates their directories, empty, where deploy/credentials/ is missing);
+# nothing reads them. tests/unit/test_deploy.py keeps these commands equal to compose.yaml's less their credentials.
 services:
   router:
     command:
