@@ -125,7 +125,11 @@ def test_a_flood_is_held_to_its_token_bucket_and_the_honest_actor_keeps_being_ad
                   f"{svc.share.refused(0)} refused; rejected {counts}")
             assert flood_steps <= 24 * spec.horizon + 1000.0 * elapsed  # the bucket's allowance
             assert counts["episodes.rate.actor"] >= flood.sent // 2 and counts["episodes.n.range"] == 1
-            assert set(counts) == {"episodes.rate.actor", "episodes.n.range"}  # nothing else refused
+            # nothing else refused but seq.ahead: a refused message moves no seq (validation comes before the table), so
+            # the flooder's seq runs ahead of its contiguous one between two admitted messages, by as many messages as
+            # the server drains in the bucket's refill time; past max_held_episodes that is seq.ahead (a queue drained
+            # in a burst on a loaded machine gets there)
+            assert set(counts) - {"episodes.seq.ahead"} == {"episodes.rate.actor", "episodes.n.range"}
             assert svc.share.refused(0) == 0  # none of the honest actor's
             assert svc.inserted == (svc.share.admitted(0) + svc.share.admitted(FLOOD_ID)) * spec.horizon
             assert svc.status().env_steps == svc.inserted  # the learner's env-step count: admitted episodes only
