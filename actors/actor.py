@@ -3,7 +3,8 @@ complete episode to the replay server. No torch: the policy runs in numpy from t
 
 Call loop::
 
-    take an id (--actor-id, or one derived from the Zenoh session id that no live actor holds: `derived_actor_id`)
+    take an id (--actor-id, or one derived from the Zenoh session id that no live actor holds and no other actor is
+        claiming at the same moment: `actors.identity.claim_actor_id`)
     fetch the learner's current weights (its queryable), bounded by weights_wait_s while a learner is alive
     while not stopped:
         no replay server alive (its liveliness token, and our episodes publisher matching its subscriber): hold what
@@ -22,19 +23,18 @@ Call loop::
 
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
 
 from actors.delivery import EpisodeDelivery
+from actors.identity import claim_actor_id, session_salt
 from common.envs import EnvSpec, env_spec, make_env, set_grasp_start_prob
 from common.log import Prefixed, get_logger
 from common.messages import (
-    MAX_ACTOR_ID,
     Control,
     Episodes,
     MessageError,
@@ -42,7 +42,6 @@ from common.messages import (
     Weights,
     incarnation_started_s,
     key_alive,
-    key_alive_all,
     key_control,
     key_stats,
     key_weights,
@@ -52,10 +51,9 @@ from common.policy import EpisodeNoise, NumpyPolicy
 from common.rejections import Rejections, guarded
 from common.schedule import ScheduleFollower, keys_used
 from common.transport import via_shared_memory
-from common.validation import MAX_INCARNATION_LEAD_S, actor_ident, check_weights
+from common.validation import MAX_INCARNATION_LEAD_S, check_weights
 
 LOG = get_logger("actor")
-AUTO_ACTOR_ID_MIN = 1024  # derived ids: [1024, MAX_ACTOR_ID]; 0..1023 are left to explicit ids (`coop train`: 0..N-1)
 LEARNER_GRACE_S = 1.0  # at start, how long to wait for a learner's liveliness token before acting without weights
 ASK_WEIGHTS_EVERY_S = 0.5  # while a live learner has not answered yet (it has not published its first weights)
 
@@ -162,32 +160,6 @@ class WeightsSlot:
         return self._latest
 
 
-def derived_actor_id(zid: str, taken: Collection[int], lo: int = AUTO_ACTOR_ID_MIN, hi: int = MAX_ACTOR_ID) -> int:
-    """The id of an actor started without --actor-id: the first candidate hashed from its Zenoh session id `zid`
-    (attempt 0, 1, ...) that no live actor holds (`taken`), in [lo, hi]; after 64 taken candidates, the next free id
-    from the first one on. Distinct sessions start from independent candidates, so actors on machines that know
-    nothing of each other rarely even try the same id, and the liveliness check skips the ones in use."""
-    span = hi - lo + 1
-    first = None
-    for attempt in range(64):
-        h = int.from_bytes(hashlib.blake2b(f"{zid}/{attempt}".encode(), digest_size=8).digest(), "little")
-        cand = lo + h % span
-        first = cand if first is None else first
-        if cand not in taken:
-            return cand
-    for k in range(span):
-        cand = lo + (first - lo + k) % span
-        if cand not in taken:
-            return cand
-    raise RuntimeError(f"actor_id: all {span} derivable ids [{lo}, {hi}] are held by live actors")
-
-
-def session_salt(zid: str) -> int:
-    """A 64-bit number from the Zenoh session id, mixed into the seeds of an actor with a derived id: an id freed by a
-    dead actor and taken again by a later one does not bring back its predecessor's episodes."""
-    return int.from_bytes(hashlib.blake2b(zid.encode(), digest_size=8, person=b"coop-seed").digest(), "little")
-
-
 def actor_seed_words(seed: int, actor_id: int, incarnation: int = 0, salt: int | None = None) -> list[int]:
     """The actor's RNG seed. Incarnation 0 keeps the original (seed, actor_id); a restarted actor (incarnation k > 0)
     gets a stream of its own, so it does not replay its predecessor's exploration noise. An actor with a derived id
@@ -213,6 +185,7 @@ class ActorProcess:
         self.session = session
         self.run_id = run_id
         self.stop = stop
+        self._claim: zenoh.LivelinessToken | None = None  # a derived id's claim, held for the actor's life
         self.actor_id, salt = self._take_id()
         self.ident = str(self.actor_id)
         self.log = Prefixed(LOG, f"[actor {self.ident}] ")
@@ -263,23 +236,19 @@ class ActorProcess:
 
     # ------------------------------------------------------------------ identity, first weights
     def _take_id(self) -> tuple[int, int | None]:
-        """(actor id, seed salt): --actor-id when given (no salt: seeds as before), else `derived_actor_id` from this
-        session's Zenoh id, skipping the ids of the run's live actors (asked through liveliness), salted seeds."""
+        """(actor id, seed salt): --actor-id when given (no salt: seeds as before), else an id claimed through
+        liveliness (`claim_actor_id`: hashed from this session's Zenoh id, none that a live actor holds or another
+        claims at the same moment), salted seeds. The claim's token is kept until `close`."""
         if self.cfg.actor_id >= 0:
             return self.cfg.actor_id, None
         zid = str(self.session.zid())
-        taken: set[int] = set()
-        for reply in self.session.liveliness().get(key_alive_all(self.run_id, "actor"), timeout=2.0):
-            if reply.ok is not None:
-                try:
-                    taken.add(actor_ident(str(reply.ok.key_expr)))
-                except MessageError:
-                    pass  # a token that is no actor's holds no id
-        actor_id = derived_actor_id(zid, taken)
-        Prefixed(LOG, f"[actor {actor_id}] ").info(
-            f"id {actor_id} derived from Zenoh session {zid} ({len(taken)} other actor(s) alive in the run); pass "
+        claim = claim_actor_id(self.session, self.run_id)
+        self._claim = claim.token
+        Prefixed(LOG, f"[actor {claim.actor_id}] ").info(
+            f"id {claim.actor_id} derived from Zenoh session {zid} and claimed ({claim.live} other actor(s) alive in "
+            f"the run, {claim.yielded} candidate(s) given up to actors claiming them at the same moment); pass "
             "--actor-id to choose one")
-        return actor_id, session_salt(zid)
+        return claim.actor_id, session_salt(zid)
 
     def _on_learner_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -451,7 +420,7 @@ class ActorProcess:
 
     def close(self) -> None:
         self.delivery.close()
-        for e in [*self._subs, self._token, self._stats_pub]:
+        for e in [*self._subs, self._token, self._stats_pub, *([self._claim] if self._claim else [])]:
             try:
                 e.undeclare()
             except Exception:  # noqa: BLE001

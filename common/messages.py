@@ -133,6 +133,17 @@ def key_alive_all(run_id: str, role: str = "*") -> str:
     return _key(run_id, "alive", role, "*")
 
 
+def key_claim(run_id: str, actor_id: int, claimant: str) -> str:
+    """Liveliness token of one claim on a derived actor id (`actors.identity.claim_actor_id`): the id and who claims
+    it, so every claimant of an id sees the others."""
+    return _key(run_id, "claim", "actor", str(actor_id), claimant)
+
+
+def key_claims(run_id: str, actor_id: int) -> str:
+    """Every claim on actor id `actor_id`."""
+    return _key(run_id, "claim", "actor", str(actor_id), "*")
+
+
 def key_control(run_id: str) -> str:
     """`Control` messages (stop) from the learner or the launcher to everyone."""
     return _key(run_id, "control")

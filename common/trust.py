@@ -17,7 +17,7 @@ Roles and what each may do (everything else is denied):
 
 | role    | puts                                   | subscribes to / queries                                 |
 | ------- | -------------------------------------- | ------------------------------------------------------- |
-| actor   | episodes, its stats, its liveliness    | weights, control, replay stats, acks; the newest weights (query weights/latest); replay, learner and actor liveliness |
+| actor   | episodes, its stats, its liveliness, its id claims (claim/actor/<id>/<claimant>) | weights, control, replay stats, acks; the newest weights (query weights/latest); replay, learner and actor liveliness; actors' id claims (query) |
 | learner | weights, control, its stats, liveliness; weights/latest replies (the only role that may answer it) | sample (the only role that may query it), actors' liveliness |
 | replay  | its stats, its liveliness, acks (the only role that may put them); sample replies | episodes, control, learner stats, weights (version); actors' liveliness |
 | status  | nothing                                | every stats and liveliness key of the run               |
@@ -38,13 +38,15 @@ _LIVE = ["declare_liveliness_subscriber", "liveliness_query"]
 _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
     "actor": [
         ("ingress", ["put"], ["episodes", "stats/actor/*"]),
-        ("ingress", ["liveliness_token"], ["alive/actor/*"]),
+        ("ingress", ["liveliness_token"], ["alive/actor/*", "claim/actor/*/*"]),
         ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0", "ack/*"]),
         ("ingress", ["query"], ["weights/latest"]),
         ("ingress", _LIVE, ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
+        ("ingress", ["liveliness_query"], ["claim/actor/*/*"]),
         ("egress", ["put"], ["weights", "control", "stats/replay/0", "ack/*"]),
         ("egress", ["reply"], ["weights/latest"]),
-        ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/learner/0", "alive/actor/*",
+                                                   "claim/actor/*/*"]),
         ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*", "stats/**"]),
         ("egress", ["declare_queryable"], ["weights/latest"]),
     ],

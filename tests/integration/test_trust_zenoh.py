@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from actors.identity import claim_actor_id
 from common.config import ReplayConfig, ZenohConfig
 from common.messages import (
     Ack,
@@ -24,6 +25,8 @@ from common.messages import (
     key_ack,
     key_alive,
     key_alive_all,
+    key_claim,
+    key_claims,
     key_control,
     key_episodes,
     key_sample,
@@ -339,6 +342,31 @@ def test_actors_may_ask_for_the_newest_weights_and_only_the_learner_may_answer(t
                             if r.ok} == {key_alive(RUN, "actor", 4242)}, what="the other actor's token")
         for t in tokens:
             t.undeclare()
+
+
+def test_actors_claim_ids_through_the_hub_and_only_actors_may_claim(tmp_path, tiny_spec):
+    """A derived id's claim (actors.identity) goes through the secured hub: one actor's claim token reaches another
+    actor, which then takes the other id of a two-id span; a claim token declared with the learner's, the replay
+    server's or a status view's credentials reaches nobody and blocks no actor."""
+    with Run(tmp_path, tiny_spec) as run:
+        actor, other_actor = run.session("actor"), run.session("actor")
+        first = claim_actor_id(actor, RUN, 2000, 2000)
+        assert first.actor_id == 2000 and first.yielded == 0
+
+        def claimants(session, actor_id: int) -> set[str]:
+            return {str(r.ok.key_expr) for r in session.liveliness().get(key_claims(RUN, actor_id), timeout=1.0) if r.ok}
+
+        wait_until(lambda: claimants(other_actor, 2000) == {key_claim(RUN, 2000, first.claimant)},
+                   what="the first actor's claim at the other actor")
+        assert claimants(other_actor, 2000) == {key_claim(RUN, 2000, first.claimant)}
+        assert claim_actor_id(other_actor, RUN, 2000, 2001).actor_id == 2001
+        forged = [run.session(r).liveliness().declare_token(key_claim(RUN, 2002, f"forged-{r}"))
+                  for r in ("learner", "replay", "status")]
+        holds_for(lambda: not claimants(actor, 2002), duration=1.0, interval=0.1, what="no forged claim at the actor")
+        assert claim_actor_id(actor, RUN, 2002, 2002).actor_id == 2002
+        for t in forged:
+            t.undeclare()
+        first.token.undeclare()
 
 
 def test_acks_reach_their_actor_and_only_the_replay_server_may_put_them(tmp_path, tiny_spec):

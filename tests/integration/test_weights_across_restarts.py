@@ -12,7 +12,8 @@ from __future__ import annotations
 import threading
 import time
 
-from actors.actor import AUTO_ACTOR_ID_MIN, ActorProcess
+from actors.actor import ActorProcess
+from actors.identity import AUTO_ACTOR_ID_MIN
 from common.config import resolve
 from common.messages import Episodes, key_alive, key_alive_all, key_episodes, key_weights
 from learner.batch_source import InProcessBatchSource

@@ -1,12 +1,14 @@
-"""Actor ids without coordination: derived from the Zenoh session id, skipping the ids of live actors; seeds."""
+"""Actor ids without a central authority: derived from the Zenoh session id, skipping the ids of live actors and
+claimed through liveliness (the race itself: tests/integration/test_actor_id_race.py); seeds."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from actors.actor import AUTO_ACTOR_ID_MIN, actor_seed_words, derived_actor_id, first_reset_seed, session_salt
-from common.messages import MAX_ACTOR_ID, key_alive, key_stats
+from actors.actor import actor_seed_words, first_reset_seed
+from actors.identity import AUTO_ACTOR_ID_MIN, derived_actor_id, rival_claimants, session_salt
+from common.messages import MAX_ACTOR_ID, key_alive, key_claim, key_claims, key_stats
 from common.validation import actor_ident
 
 
@@ -29,6 +31,14 @@ def test_ids_held_by_live_actors_are_skipped():
     assert derived_actor_id(zid, {10, 11, 13}, lo=10, hi=13) == 12
     with pytest.raises(RuntimeError, match="actor_id"):
         derived_actor_id(zid, {10, 11}, lo=10, hi=11)
+
+
+def test_claim_keys_name_the_id_and_the_claimant():
+    assert key_claim("r1", 1500, "ab12-0f") == "coop/r1/claim/actor/1500/ab12-0f"
+    assert key_claims("r1", 1500) == "coop/r1/claim/actor/1500/*"
+    # a query returns our own token (from the session and through the hub): only other names are rivals
+    assert rival_claimants(["ab12-0f", "ab12-0f"], "ab12-0f") == set()
+    assert rival_claimants(["ab12-0f", "cd34-01"], "ab12-0f") == {"cd34-01"}
 
 
 def test_seeds_of_derived_ids_also_depend_on_the_session():

@@ -46,7 +46,14 @@ def test_access_control_allows_each_role_its_grants_only():
     assert allowed("actor", "egress", "reply") >= {"coop/r1/weights/latest"}
     # actors hear the learner's and each other's liveliness (start-up wait; derived ids skip the live ones)
     assert allowed("actor", "ingress", "liveliness_query") == {
-        "coop/r1/alive/replay/0", "coop/r1/alive/learner/0", "coop/r1/alive/actor/*"}
+        "coop/r1/alive/replay/0", "coop/r1/alive/learner/0", "coop/r1/alive/actor/*", "coop/r1/claim/actor/*/*"}
+    # derived ids are claimed (actors.identity): actors declare and query claims and hear each other's; nobody else
+    assert allowed("actor", "ingress", "liveliness_token") == {"coop/r1/alive/actor/*", "coop/r1/claim/actor/*/*"}
+    assert "coop/r1/claim/actor/*/*" in allowed("actor", "egress", "liveliness_token") & allowed("actor", "egress", "reply")
+    for role in ("learner", "replay", "status"):
+        for flow in ("ingress", "egress"):
+            assert not any("claim" in k for m in ("liveliness_token", "liveliness_query", "reply")
+                           for k in allowed(role, flow, m))
     # the replay server follows the learner's version in its weights broadcasts, and may not publish any
     assert "coop/r1/weights" in allowed("replay", "ingress", "declare_subscriber")
     assert "coop/r1/weights" in allowed("replay", "egress", "put")
