@@ -26,7 +26,8 @@
 #   both rates with `coop status --run-id RUN_ID --connect tcp/HEAD:7447` and size the next job from them.
 # - Component 0: a GPU, a few cores (router, replay server, the learner and its evaluation episodes, which it
 #   steps on the CPU), memory for the replay buffer (capacity transitions, float32; 1M FetchPush transitions are
-#   about 0.15 GB).
+#   about 0.15 GB). Its memory is per CPU (4 x 8G), as the actors' is: sbatch passes component 0's --mem on to
+#   the later components (Slurm 22.05), where it clashes with their --mem-per-cpu and sbatch refuses the job.
 # - --time: the FetchPush recipe's 800k env steps take about an hour on a 2-core machine (docs/results.md).
 #   SLURM sends the script SIGTERM 120 s before the limit (--signal): the learner checkpoints and exits.
 # - The run directory must be on storage every GPU node sees (the submit directory usually is): a requeued job
@@ -45,7 +46,7 @@
 #SBATCH --ntasks=1
 #SBATCH --cpus-per-task=4
 #SBATCH --gres=gpu:1
-#SBATCH --mem=32G
+#SBATCH --mem-per-cpu=8G
 #SBATCH hetjob
 #SBATCH --partition=cpu
 #SBATCH --nodes=2

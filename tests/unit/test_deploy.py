@@ -25,7 +25,7 @@ from tests.conftest import require_tool
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 IMAGE_ROOT = "/opt/coop-rl"  # the repository's place in the images (WORKDIR) and in the systemd units
-SHELL_SCRIPTS = sorted([*DEPLOY.glob("*.sh"), *DEPLOY.glob("slurm/*.sbatch")])
+SHELL_SCRIPTS = sorted([*DEPLOY.glob("*.sh"), *DEPLOY.glob("slurm/*.sh"), *DEPLOY.glob("slurm/*.sbatch")])
 DOCKERFILES = [DEPLOY / "docker" / "Dockerfile", DEPLOY / "docker" / "Dockerfile.cuda"]
 UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
 ROLES = ("router", "replay", "learner", "actor")
@@ -485,8 +485,8 @@ def _readme_install() -> tuple[str, str]:
 
 
 # What .ci/run installs for the test suite only, not to run coop: iproute2 (`ip netns`) for tests/multihost/, openssl
-# (the TLS tests' CA) and systemd (systemd-analyze verifies the units).
-CI_TEST_ONLY_APT = {"iproute2", "openssl", "systemd"}
+# (the TLS tests' CA), systemd (systemd-analyze verifies the units), slurm-wlm and munge (tests/e2e/test_slurm.py).
+CI_TEST_ONLY_APT = {"iproute2", "openssl", "systemd", "slurm-wlm", "munge"}
 
 
 def _apt_packages(lines: list[str]) -> set[str]:
@@ -552,6 +552,9 @@ def test_sbatch_is_a_heterogeneous_job_with_its_directives_first():
     head, _, tail = text.partition("#SBATCH hetjob")
     assert tail, "no hetjob separator"
     assert "--gres=gpu" in head and "--gres" not in tail  # the GPU for component 0, the learner's
+    # sbatch (Slurm 22.05) passes component 0's --mem on to the later components, where it clashes with their
+    # --mem-per-cpu: the job is refused at submission (tests/e2e/test_slurm.py submits it for real)
+    assert "--mem=" not in head and "--mem-per-cpu=" in head and "--mem-per-cpu=" in tail
     assert re.search(r"srun --het-group=1\b[^\n]*\n\s*coop actor", text)
 
 
