@@ -86,7 +86,8 @@ def offscreen_gl() -> None:
 def require_tool(tool: str, switch: str, why: str) -> str:
     """The path of the command-line `tool` a test needs. Where it is missing the test is skipped with `why`, or, with
     the environment variable `switch` set to 1 (.ci/run sets it for each tool it installs), fails, so CI never hides a
-    skipped test: COOP_REQUIRE_OPENSSL, COOP_REQUIRE_SYSTEMD_ANALYZE, COOP_REQUIRE_KUBECTL, like COOP_REQUIRE_GL."""
+    skipped test: COOP_REQUIRE_OPENSSL, COOP_REQUIRE_SYSTEMD_ANALYZE, COOP_REQUIRE_KUBECTL, COOP_REQUIRE_SLURM, like
+    COOP_REQUIRE_GL."""
     path = shutil.which(tool)
     if path is not None:
         return path
