@@ -32,11 +32,15 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libosmesa6 libgl1 \
     && rm -rf /var/lib/apt/lists/*
 
-# The image's user and the run directories' volume, shared by both targets: an unprivileged user; /runs is where run
+# Shared by both targets. The repository goes to WORKDIR (the recipes deploy/*.toml and Zenoh configurations
+# deploy/zenoh/*.json5 name paths relative to it, so the image runs from it; .dockerignore keeps runs/, credentials
+# and caches out). An unprivileged user (each target switches to it once its installs are done); /runs is where run
 # directories go (a volume: compose.yaml, k8s/pvc.yaml; a fresh named volume mounted there starts with this
-# ownership), and runs/ points there (below, once the repository is in), so the default run directory runs/<run-id>
-# lands in it too.
+# ownership), and runs/ points there, so the default run directory runs/<run-id> lands in it too.
 RUN useradd --create-home --uid 1000 coop && mkdir -p /runs && chown coop:coop /runs
+WORKDIR /opt/coop-rl
+RUN ln -s /runs runs
+VOLUME ["/runs"]
 EXPOSE 7447
 ENTRYPOINT ["coop"]
 CMD ["--help"]
@@ -44,16 +48,11 @@ CMD ["--help"]
 # ---------------------------------------------------------------------------------------------- actor: torch-free
 FROM base AS actor
 ARG COOP_EXTRAS=""
-# The repository itself (the recipes deploy/*.toml and Zenoh configurations deploy/zenoh/*.json5 name paths
-# relative to it, so the image runs from it: WORKDIR). .dockerignore keeps runs/, certificates and caches out.
-WORKDIR /opt/coop-rl
 COPY . .
 RUN pip install -e ".${COOP_EXTRAS:+[$COOP_EXTRAS]}" \
     && coop --help >/dev/null \
-    && python -c "import mujoco, zenoh, importlib.util as u; assert u.find_spec('torch') is None" \
-    && ln -s /runs runs
+    && python -c "import mujoco, zenoh, importlib.util as u; assert u.find_spec('torch') is None"
 USER 1000:1000
-VOLUME ["/runs"]
 
 # ---------------------------------------------------------------------------------------------- full (default)
 FROM base AS full
@@ -63,12 +62,8 @@ ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install --index-url "${TORCH_INDEX_URL}" torch==2.13.0 \
     && python -c "import torch; assert torch.version.cuda is None, torch.version.cuda"
 
-# The repository, as in the actor target.
-WORKDIR /opt/coop-rl
 COPY . .
 RUN pip install -e ".[dev]" \
     && coop --help >/dev/null \
-    && python -c "import mujoco, robosuite, zenoh; mujoco.GLContext(64, 64).make_current()" \
-    && ln -s /runs runs
+    && python -c "import mujoco, robosuite, zenoh; mujoco.GLContext(64, 64).make_current()"
 USER 1000:1000
-VOLUME ["/runs"]

@@ -532,10 +532,10 @@ def test_the_cpu_images_actor_target_is_torch_free():
     (arg,) = [line for line in actor if line.startswith("ARG COOP_EXTRAS")]
     assert arg == 'ARG COOP_EXTRAS=""'  # the plain install unless a build asks for an extra
     assert "find_spec('torch') is None" in pip[0]  # the build fails if any dependency pulled torch in
-    # each target runs as the unprivileged user, from the repository, with the run volume
+    # both targets build on the base (the repository's place, the run volume) and run as the unprivileged user
+    assert f"WORKDIR {IMAGE_ROOT}" in stages["base"] and 'VOLUME ["/runs"]' in stages["base"]
     for target in ("actor", "full"):
-        lines = stages[target]
-        assert "USER 1000:1000" in lines and 'VOLUME ["/runs"]' in lines and f"WORKDIR {IMAGE_ROOT}" in lines, target
+        assert stages[target][-1] == "USER 1000:1000", target
 
 
 @pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
