@@ -67,7 +67,7 @@ class EpisodeDelivery:
         self.episodes = 0
         self.success: deque = deque(maxlen=100)  # the last 100 episodes put
         self._pub = session.declare_publisher(
-            key_episodes(run_id), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+            key_episodes(run_id, actor_id), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
         )
         rej = rejections
         self._subs = [

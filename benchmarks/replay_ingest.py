@@ -50,7 +50,7 @@ def publisher_child(zcfg, run_id: str, spec, n_episodes: int, seed: int, command
     payload = synthetic_episodes(spec, n_episodes, np.random.default_rng(seed), actor_id=seed).encode()
     with open_session(zcfg) as session:
         pub = session.declare_publisher(
-            key_episodes(run_id),
+            key_episodes(run_id, seed),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )

@@ -149,8 +149,8 @@ def scale_server_child(zcfg, run_id: str, env_id: str, prefill: int, max_batch_s
     finished = [0]  # messages whose insert returned (ReplayServer.episode_messages counts them on arrival, before it)
     insert_payload = service.insert_payload
 
-    def timed_insert(payload: bytes) -> bool:
-        ok = insert_payload(payload)
+    def timed_insert(payload: bytes, key_actor: int | None = None) -> bool:
+        ok = insert_payload(payload, key_actor=key_actor)
         last_insert[0] = time.monotonic()
         finished[0] += 1
         return ok
@@ -215,7 +215,7 @@ def producer_child(index: int, n_producers: int, zcfg, run_id: str, spec, envs_p
                         continue
                     session = stack.enter_context(open_session(zcfg))
                     pub = session.declare_publisher(
-                        key_episodes(run_id),
+                        key_episodes(run_id, i),
                         congestion_control=zenoh.CongestionControl.BLOCK,
                         reliability=zenoh.Reliability.RELIABLE,
                     )

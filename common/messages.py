@@ -89,9 +89,16 @@ def _key(run_id: str, *parts: str) -> str:
     return "/".join(("coop", run_id) + parts)
 
 
-def key_episodes(run_id: str) -> str:
-    """Actors put `Episodes` here; the replay server subscribes."""
-    return _key(run_id, "episodes")
+def key_episodes(run_id: str, actor_id: int | str) -> str:
+    """Actor `actor_id` puts its `Episodes` here (a key of its own, which the hub's access control can bind to that
+    actor's credentials: `common.trust`); the replay server subscribes to `key_episodes_all`."""
+    return _key(run_id, "episodes", str(actor_id))
+
+
+def key_episodes_all(run_id: str) -> str:
+    """Every actor's episodes key; the replay server checks that each message's actor id is its key's
+    (`common.validation.actor_ident`)."""
+    return _key(run_id, "episodes", "*")
 
 
 def key_sample(run_id: str) -> str:

@@ -21,6 +21,11 @@ Roles and what each may do (everything else is denied):
 | learner | weights, control, its stats, liveliness; weights/latest replies (the only role that may answer it) | sample (the only role that may query it), actors' liveliness |
 | replay  | its stats, its liveliness, acks (the only role that may put them); sample replies | episodes, control, learner stats, weights (version); actors' liveliness |
 | status  | nothing                                | every stats and liveliness key of the run               |
+| actor-K | the actor's, for id K only: episodes/K, stats/actor/K, liveliness alive/actor/K (no claims) | the actor's, but of the acks only ack/K |
+
+`actor-K` (K = 0, 1, ...: `actor_users`, issued by `coop credentials --actors N`) binds an actor's credentials to its
+id, so that no actor can put episodes, stats or a liveliness token under another's id, nor hear another's acks; the
+shared `actor` role stays for runs whose actors derive their ids (any id, hence claims).
 """
 
 from __future__ import annotations
@@ -36,21 +41,31 @@ DEPLOYED_ROLES = ("router", *ROLES)  # the roles `coop credentials` makes a dire
 
 # (flow, message kinds, key expressions under coop/<run>) allowed to each role, as seen by the hub.
 _LIVE = ["declare_liveliness_subscriber", "liveliness_query"]
-_GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
-    "actor": [
-        ("ingress", ["put"], ["episodes", "stats/actor/*"]),
-        ("ingress", ["liveliness_token"], ["alive/actor/*", "claim/actor/*/*"]),
-        ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0", "ack/*"]),
+
+
+def actor_grants(me: str = "*") -> list[tuple[str, list[str], list[str]]]:
+    """The actor role's grants. `me`: the id its credentials are bound to ('*': the shared `actor` role, any id, which
+    derives its own with claims). An actor of its own id puts, declares and hears its own keys only (episodes, stats,
+    liveliness, acks), and needs no claims; what it only listens to (weights, control, the others' liveliness and the
+    replay server's subscription to every actor's episodes, which its publisher must hear of) is the role's."""
+    claims = ["claim/actor/*/*"] if me == "*" else []
+    return [
+        ("ingress", ["put"], [f"episodes/{me}", f"stats/actor/{me}"]),
+        ("ingress", ["liveliness_token"], [f"alive/actor/{me}", *claims]),
+        ("ingress", ["declare_subscriber"], ["weights", "control", "stats/replay/0", f"ack/{me}"]),
         ("ingress", ["query"], ["weights/latest"]),
         ("ingress", _LIVE, ["alive/replay/0", "alive/learner/0", "alive/actor/*"]),
-        ("ingress", ["liveliness_query"], ["claim/actor/*/*"]),
-        ("egress", ["put"], ["weights", "control", "stats/replay/0", "ack/*"]),
+        *([("ingress", ["liveliness_query"], claims)] if claims else []),
+        ("egress", ["put"], ["weights", "control", "stats/replay/0", f"ack/{me}"]),
         ("egress", ["reply"], ["weights/latest"]),
-        ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/learner/0", "alive/actor/*",
-                                                   "claim/actor/*/*"]),
-        ("egress", ["declare_subscriber"], ["episodes", "stats/actor/*", "stats/**"]),
+        ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/learner/0", "alive/actor/*", *claims]),
+        ("egress", ["declare_subscriber"], ["episodes/*", "stats/actor/*", "stats/**"]),
         ("egress", ["declare_queryable"], ["weights/latest"]),
-    ],
+    ]
+
+
+_GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
+    "actor": actor_grants(),
     "learner": [
         ("ingress", ["put"], ["weights", "control", "stats/learner/0"]),
         ("ingress", ["query"], ["sample"]),
@@ -65,13 +80,13 @@ _GRANTS: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("egress", ["declare_queryable"], ["sample"]),
     ],
     "replay": [
-        ("ingress", ["declare_subscriber"], ["episodes", "control", "stats/learner/0", "weights"]),
+        ("ingress", ["declare_subscriber"], ["episodes/*", "control", "stats/learner/0", "weights"]),
         ("ingress", ["declare_queryable"], ["sample"]),
         ("ingress", ["reply"], ["sample"]),
         ("ingress", ["put"], ["stats/replay/0", "ack/*"]),
         ("ingress", ["liveliness_token"], ["alive/replay/0"]),
         ("ingress", _LIVE, ["alive/replay/0", "alive/actor/*"]),
-        ("egress", ["put"], ["episodes", "control", "stats/learner/0", "weights"]),
+        ("egress", ["put"], ["episodes/*", "control", "stats/learner/0", "weights"]),
         ("egress", ["query"], ["sample"]),
         ("egress", ["liveliness_token", "reply"], ["alive/replay/0", "alive/actor/*"]),
         ("egress", ["declare_subscriber"], ["stats/replay/0", "stats/**", "ack/*"]),
@@ -95,23 +110,32 @@ _ANY_RUN = {
 }
 
 
-def access_control(run_id: str = "*") -> dict[str, Any]:
+def actor_users(actors: int) -> list[str]:
+    """The users (and certificate common names) of per-actor credentials: actor-0 .. actor-(actors-1), each bound to
+    its own id (`actor_grants`)."""
+    return [f"actor-{k}" for k in range(actors)]
+
+
+def access_control(run_id: str = "*", actors: int = 0) -> dict[str, Any]:
     """Zenoh's `access_control` section for the hub of run `run_id` ('*': any run): deny by default, allow each role
-    (username or certificate common name equal to the role's name) exactly its grants."""
+    (username or certificate common name equal to the role's name) exactly its grants, and each of the first `actors`
+    per-actor users (`actor_users`) the actor role's grants for its own id only."""
     prefix = f"coop/{run_id}"
+    holders = [(role, role, _GRANTS[role]) for role in ROLES]
+    holders += [(user, "actor", actor_grants(str(k))) for k, user in enumerate(actor_users(actors))]
     rules, subjects, policies = [], [], []
-    for role in ROLES:
+    for name, role, role_grants in holders:
         ids = []
-        grants = [(f, m, [f"{prefix}/{k}" for k in keys]) for f, m, keys in _GRANTS[role]]
+        grants = [(f, m, [f"{prefix}/{k}" for k in keys]) for f, m, keys in role_grants]
         if run_id != "*":
             grants += _ANY_RUN.get(role, [])
         for i, (flow, messages, keys) in enumerate(grants):
-            rid = f"{role}-{flow}-{i}"
+            rid = f"{name}-{flow}-{i}"
             rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys})
             ids.append(rid)
-        # Two subjects per role: by user/password name, or by TLS certificate common name (lists in one subject AND).
-        subjects += [{"id": f"{role}-by-username", "usernames": [role]}, {"id": f"{role}-by-cert", "cert_common_names": [role]}]
-        policies.append({"rules": ids, "subjects": [f"{role}-by-username", f"{role}-by-cert"]})
+        # Two subjects per holder: by user/password name, or by TLS certificate common name (lists in one subject AND).
+        subjects += [{"id": f"{name}-by-username", "usernames": [name]}, {"id": f"{name}-by-cert", "cert_common_names": [name]}]
+        policies.append({"rules": ids, "subjects": [f"{name}-by-username", f"{name}-by-cert"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -230,13 +254,14 @@ def tls_files(role_dir: str, role: str) -> tuple[str, str, str]:
 
 
 def credential_configs(run_id: str, passwords: dict[str, str], listen: list[str], connect: list[str],
-                       role_dirs: dict[str, str], tls: bool = False) -> dict[str, dict[str, Any]]:
+                       role_dirs: dict[str, str], tls: bool = False, actors: int = 0) -> dict[str, dict[str, Any]]:
     """The Zenoh configuration of each deployed role (`DEPLOYED_ROLES`) of run `run_id` ('*': any run), as `coop
     credentials` writes them: the router listens at `listen`, admits the users of its users file
-    (`role_dirs["router"]/users.txt`, one per role of `ROLES`) and enforces the run's access control; every other role
-    is its client at `connect` with its own password only. With `tls`, mutual TLS as well: each role presents its own
-    certificate (common name = role) and trusts the run's CA only; `role_dirs[role]` is where that role's process
-    finds its files (`tls_files`)."""
+    (`role_dirs["router"]/users.txt`, one per role of `ROLES` and per actor user) and enforces the run's access
+    control; every other role is its client at `connect` with its own password only, and so is each of the first
+    `actors` per-actor users (`actor_users`: `passwords` and `role_dirs` hold theirs too), bound to its own id. With
+    `tls`, mutual TLS as well: each role presents its own certificate (common name = role, or actor user) and trusts
+    the run's CA only; `role_dirs[role]` is where that role's process finds its files (`tls_files`)."""
     rdir = role_dirs["router"]
     router: dict[str, Any] = {
         "mode": "router",
@@ -244,10 +269,11 @@ def credential_configs(run_id: str, passwords: dict[str, str], listen: list[str]
         "scouting": {"multicast": {"enabled": False}},
         # The router only accepts: it needs the users file, no user/password of its own.
         "transport": {"auth": {"usrpwd": {"dictionary_file": f"{rdir}/users.txt"}}},
-        "access_control": access_control(run_id),
+        "access_control": access_control(run_id, actors),
     }
     out = {"router": router}
-    for role in ROLES:
+    clients = [*ROLES, *actor_users(actors)]
+    for role in clients:
         out[role] = role_config(role, passwords[role], connect)
     if tls:
         ca, cert, key = tls_files(rdir, "router")
@@ -255,7 +281,7 @@ def credential_configs(run_id: str, passwords: dict[str, str], listen: list[str]
             "root_ca_certificate": ca, "listen_certificate": cert, "listen_private_key": key,
             "connect_certificate": cert, "connect_private_key": key, "enable_mtls": True, "verify_name_on_connect": True,
         }}
-        for role in ROLES:
+        for role in clients:
             ca, cert, key = tls_files(role_dirs[role], role)
             out[role]["transport"]["link"] = {"tls": {
                 "root_ca_certificate": ca, "connect_certificate": cert, "connect_private_key": key,

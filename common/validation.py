@@ -194,7 +194,8 @@ def reported_version(values: dict, known: int | None = None) -> int:
 
 
 def actor_ident(key: str) -> int:
-    """The actor id at the end of a liveliness key ``coop/<run>/alive/actor/<id>``: a decimal in [0, MAX_ACTOR_ID]."""
+    """The actor id at the end of an actor's key (its liveliness token ``coop/<run>/alive/actor/<id>``, its episodes
+    ``coop/<run>/episodes/<id>``): a decimal in [0, MAX_ACTOR_ID]."""
     ident = key.rsplit("/", 1)[-1]
     if not (ident.isascii() and ident.isdigit() and int(ident) <= MAX_ACTOR_ID):
         raise _err("ident", "range", f"actor id {ident[:40]!r} is not a number in [0, {MAX_ACTOR_ID}]")

@@ -4,6 +4,7 @@ unit mounts its own role's directory and nothing else.
     coop credentials --run-id push1 --out deploy/credentials --router-host 10.0.0.5
     coop credentials --run-id push1 --out deploy/credentials --tls --router-host router --router-host 10.0.0.5 \\
         --mount /etc/coop-rl/credentials        # where each container sees its role's directory
+    coop credentials --run-id push1 --out /etc/coop-rl/credentials --router-host 10.0.0.5 --actors 16
 
 writes, owner-only (directories 0700, files 0600):
 
@@ -12,7 +13,14 @@ writes, owner-only (directories 0700, files 0600):
     DIR/learner/  learner.json5
     DIR/actor/    actor.json5
     DIR/status/   status.json5 (for `coop status`, run on this machine)
+    DIR/actor-K/  actor-K.json5, K = 0 .. N-1 with `--actors N`: an actor bound to id K
     DIR/README.txt
+
+`--actors N` issues per-actor credentials besides the shared actor role: user (and with --tls certificate common name)
+`actor-K` has its own password and may act only as actor K (its episodes, stats, liveliness token and acks: the
+router's access control, `common.trust.actor_grants`), so no actor can speak or hear for another. A Zenoh file cannot
+say which id a component takes: actor K runs `coop actor --actor-id K --zenoh-config DIR/actor-K/actor-K.json5` (with
+another id its puts and its acks are denied at the router). The shared `actor` role stays for actors that derive ids.
 
 With `--tls` each role's directory also holds the run's CA certificate `ca.crt` and the role's own key pair
 (`ROLE.crt`, `ROLE.key`: EC P-256, common name = role, which the router's access control matches): only the router's
@@ -33,9 +41,11 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from common.messages import MAX_ACTOR_ID
 from common.trust import (
     DEPLOYED_ROLES,
     ROLES,
+    actor_users,
     credential_configs,
     new_passwords,
     to_json5,
@@ -69,6 +79,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="Where the router, replay server, learner and actors find their role's directory, e.g. a "
                    "container's mount point; '{role}' in PATH is the role's name (default: DIR/{role}, absolute). The "
                    "status role's file keeps this machine's paths.")
+    p.add_argument("--actors", type=int, default=0, metavar="N",
+                   help="Also issue per-actor credentials actor-0 .. actor-(N-1), DIR/actor-K/ each, bound to actor id "
+                   "K by the router's access control (run with --actor-id K). Default: 0, the shared actor role only.")
     p.add_argument("--days", type=int, default=365, help="Validity of the certificates in days (default: 365).")
     p.add_argument("--keep-ca-key", action="store_true",
                    help=f"Keep the CA's key in DIR/{CA_PRIVATE}/ (owner-only; never deploy it). Default: discard it.")
@@ -103,6 +116,8 @@ def check_args(args: argparse.Namespace) -> dict:
         raise ValueError(f"--run-id: {args.run_id!r}: letters, digits, '.', '_' and '-' only (or '*' for any run)")
     if not args.out:
         raise ValueError("--out is required")
+    if not 0 <= args.actors <= MAX_ACTOR_ID + 1:
+        raise ValueError(f"--actors: {args.actors}: between 0 and {MAX_ACTOR_ID + 1}")
     if args.days < 1:
         raise ValueError(f"--days: {args.days}: at least 1")
     hosts = list(args.router_host or ["localhost", "127.0.0.1"])
@@ -120,7 +135,7 @@ def check_args(args: argparse.Namespace) -> dict:
     if args.tls and shutil.which("openssl") is None:
         raise RuntimeError("--tls needs the openssl command (e.g. apt-get install openssl)")
     return {"run_id": args.run_id, "out": out, "hosts": hosts, "sans": sans, "listen": listen, "connect": connect,
-            "mount": mount, "tls": args.tls, "days": args.days}
+            "mount": mount, "tls": args.tls, "days": args.days, "actors": args.actors}
 
 
 def _openssl(*argv: str, cwd: Path) -> None:
@@ -158,7 +173,9 @@ def _readme(s: dict) -> str:
         f"Each directory ROLE/ holds ROLE.json5{tls}: mount or copy exactly one role's directory\n"
         f"to each component, where its file expects it ({s['mount']}), and give it\n"
         f"`--zenoh-config {s['mount'].replace('{role}', 'ROLE')}/ROLE.json5` (status: this machine's status/status.json5).\n"
-        "router/users.txt holds every role's password: it belongs on the router only.\n"
+        + ("actor-K/ (K = 0, 1, ...) is actor K's own: run it as `coop actor --actor-id K` (its other ids are denied).\n"
+           if s.get("actors") else "")
+        + "router/users.txt holds every role's password: it belongs on the router only.\n"
         + (f"{CA_PRIVATE}/ holds the CA's key: NEVER deploy it (anyone with it can mint any role's certificate).\n"
            if (s["out"] / CA_PRIVATE).exists() else "")
     )
@@ -167,7 +184,8 @@ def _readme(s: dict) -> str:
 def write_credentials(s: dict, force: bool = False, keep_ca_key: bool = False) -> dict[str, Path]:
     """Write the run's credentials into s["out"] (see the module's docstring); the directory of each role."""
     out: Path = s["out"]
-    ours = [out / r for r in (*DEPLOYED_ROLES, CA_PRIVATE)] + [out / "README.txt"]
+    names = (*DEPLOYED_ROLES, *actor_users(s.get("actors", 0)))  # a directory each
+    ours = [out / r for r in (*DEPLOYED_ROLES, CA_PRIVATE)] + sorted(out.glob("actor-*")) + [out / "README.txt"]
     existing = [p.name for p in ours if p.exists()]
     if existing and not force:
         raise FileExistsError(f"--out {out} already holds credentials ({', '.join(existing)}): pass --force to replace them")
@@ -178,16 +196,20 @@ def write_credentials(s: dict, force: bool = False, keep_ca_key: bool = False) -
             p.unlink()
     out.mkdir(mode=0o700, parents=True, exist_ok=True)
     dirs = {}
-    for role in DEPLOYED_ROLES:
+    for role in names:
         dirs[role] = out / role
         dirs[role].mkdir(mode=0o700)
         dirs[role].chmod(0o700)
-    mounted = {r: str(dirs[r]) if r == "status" else s["mount"].replace("{role}", r) for r in DEPLOYED_ROLES}
-    pw = new_passwords(ROLES)
-    cfgs = credential_configs(s["run_id"], pw, s["listen"], s["connect"], mounted, tls=s["tls"])
+    mounted = {r: str(dirs[r]) if r == "status" else s["mount"].replace("{role}", r) for r in names}
+    pw = new_passwords((*ROLES, *names[len(DEPLOYED_ROLES):]))
+    cfgs = credential_configs(s["run_id"], pw, s["listen"], s["connect"], mounted, tls=s["tls"],
+                              actors=s.get("actors", 0))
     for role, cfg in cfgs.items():
         if role == "router":
             use = f"coop router --zenoh-config {mounted[role]}/router.json5"
+        elif role.startswith("actor-"):
+            use = (f"coop actor --run-id {s['run_id']} --actor-id {role.removeprefix('actor-')} "
+                   f"--zenoh-config {mounted[role]}/{role}.json5")
         else:
             use = f"coop {role} --run-id {s['run_id']} --zenoh-config {mounted[role]}/{role}.json5"
         note = (f"coop credentials: the {role} role of run {s['run_id']} (owner-only; mount this directory on the "
@@ -197,9 +219,9 @@ def write_credentials(s: dict, force: bool = False, keep_ca_key: bool = False) -
     if s["tls"]:
         with tempfile.TemporaryDirectory(prefix="coop-ca-") as tmp:
             work = Path(tmp)
-            make_certificates(work, s["run_id"], DEPLOYED_ROLES, s["sans"], s["days"])
+            make_certificates(work, s["run_id"], names, s["sans"], s["days"])
             ca = (work / "ca.crt").read_text()
-            for role in DEPLOYED_ROLES:
+            for role in names:
                 write_private(dirs[role] / "ca.crt", ca)
                 for suffix in ("crt", "key"):
                     write_private(dirs[role] / f"{role}.{suffix}", (work / f"{role}.{suffix}").read_text())

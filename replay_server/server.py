@@ -1,9 +1,11 @@
 """The replay server's Zenoh front end: episodes in (subscriber), batches out (queryable), flow and stats out.
 
-Call loop: actors put `Episodes` on `key_episodes` (each numbered one stored is acknowledged with an `Ack` on
-`key_ack(run, actor_id)`, docs/design.md "Delivery of episodes"); the learner sends `BatchRequest` queries to `key_sample` and gets
-`Batches` replies (or a 'wait' error when the rate limiter holds sampling back); every `stats_every_s`, and at once
-whenever insert permission flips, the server puts its `Stats` (with `insert_allowed`) on `key_stats(run, 'replay')`.
+Call loop: each actor puts `Episodes` on its own `key_episodes` (the server hears them all, `key_episodes_all`, and
+rejects a message whose actor id is not its key's, ``episodes.key.mismatch``; each numbered one stored is
+acknowledged with an `Ack` on `key_ack(run, actor_id)`, docs/design.md "Delivery of episodes"); the learner sends
+`BatchRequest` queries to `key_sample` and gets `Batches` replies (or a 'wait' error when the rate limiter holds
+sampling back); every `stats_every_s`, and at once whenever insert permission flips, the server puts its `Stats`
+(with `insert_allowed`) on `key_stats(run, 'replay')`.
 It follows the learner's policy version (the header of each `Weights` broadcast, and the learner's stats): the
 reference of each episode's policy lag (`common.policy_lag`) and the bound on the versions episodes may claim.
 """
@@ -27,7 +29,7 @@ from common.messages import (
     key_alive,
     key_alive_all,
     key_control,
-    key_episodes,
+    key_episodes_all,
     key_sample,
     key_stats,
     key_weights,
@@ -60,7 +62,7 @@ class ReplayServer:
         self.acks_sent = 0
         service.on_ack = self._put_ack
         # Every callback is guarded: a message that breaks one is counted, never raised into Zenoh's thread.
-        self._sub = session.declare_subscriber(key_episodes(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
+        self._sub = session.declare_subscriber(key_episodes_all(run_id), guarded(self._on_episodes, self.rejections, "episodes"))
         self._queryable = session.declare_queryable(key_sample(run_id), guarded(self._on_query, self.rejections, "batch_request"))
         self._control = session.declare_subscriber(key_control(run_id), guarded(self._on_control, self.rejections, "control"))
         # The learner's stats tell its newest policy version, the bound on the versions episodes may claim.
@@ -81,7 +83,9 @@ class ReplayServer:
         self.episode_messages += 1
         if via_shared_memory(sample.payload):
             self.episodes_via_shm += 1
-        self.service.insert_payload(sample.payload.to_bytes())
+        # The key's id first: a key that is no actor's is rejected before the payload is decoded (``episodes.ident.range``).
+        key_actor = actor_ident(str(sample.key_expr))
+        self.service.insert_payload(sample.payload.to_bytes(), key_actor=key_actor)
 
     def _on_actor_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

@@ -214,9 +214,13 @@ class ReplayService:
         except Refused as e:
             raise MessageError(str(e), reason=e.reason) from None
 
-    def insert_payload(self, payload: bytes) -> bool:
+    def insert_payload(self, payload: bytes, key_actor: int | None = None) -> bool:
         """Decode, validate against the run and insert one wire message; True when inserted. A bad message is
         rejected, counted by reason and leaves the buffer and the dedup table untouched; nothing raises.
+
+        `key_actor`: the actor id of the key the message came on (`key_episodes`); a message that says another id is
+        rejected (``episodes.key.mismatch``): where the hub binds each key to one actor's credentials
+        (`common.trust`), no actor can speak for another. None (in-process transports): not checked.
 
         A numbered message (seq > 0) is deduplicated per sender (`replay_server.dedup`): a duplicate is counted, not
         inserted, and acknowledged again; a seq further past its sender's contiguous one than any actor can have in
@@ -227,6 +231,9 @@ class ReplayService:
         ack = None
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
+            if key_actor is not None and eps.actor_id != key_actor:
+                raise MessageError(f"key: actor {eps.actor_id}'s episodes came on actor {key_actor}'s key",
+                                   reason="key.mismatch")
             with self._insert_lock:
                 arrival = None
                 if eps.seq:

@@ -2,7 +2,8 @@
 but its own role's file as generated (the files say where to listen and connect): a small FetchReach run to its end,
 with and without --tls. Meanwhile the status role's file hears the run, and the router refuses an outsider without
 credentials, an actor holding the learner's password and (with --tls) another run's certificate; an actor's
-credentials cannot stop the run."""
+credentials cannot stop the run. With --tls the actor runs with per-actor credentials (`--actors 1`: actor-0, bound to
+id 0 by the router), without it with the shared actor role."""
 
 from __future__ import annotations
 
@@ -47,11 +48,12 @@ def test_a_run_on_its_generated_credentials_refusing_everyone_else(tmp_path, tls
     ep = f"{proto}/{host}:{port}"
     creds, run_dir = tmp_path / "creds", tmp_path / "run"
     flags = ["--listen", f"{proto}/0.0.0.0:{port}", "--connect", ep, *(["--tls"] if tls else [])]
-    coop("credentials", "--run-id", RUN, "--out", str(creds), *flags, timeout=120)
+    coop("credentials", "--run-id", RUN, "--out", str(creds), *flags, "--actors", "1", timeout=120)
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
 
-    def start(role: str, *extra: str) -> subprocess.Popen:
-        return subprocess.Popen([*COOP, role, "--zenoh-config", str(creds / role / f"{role}.json5"), *extra],
+    def start(role: str, *extra: str, user: str | None = None) -> subprocess.Popen:
+        user = user or role
+        return subprocess.Popen([*COOP, role, "--zenoh-config", str(creds / user / f"{user}.json5"), *extra],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
     common = ["--run-id", RUN, "--env", "FetchReach-v4", "--run-dir", str(run_dir)]
@@ -61,7 +63,7 @@ def test_a_run_on_its_generated_credentials_refusing_everyone_else(tmp_path, tls
         assert first.startswith("[router] listening"), first
         procs["learner"] = start("learner", *common, "--total-env-steps", "1500", "--eval-every", "1000",
                                  "--eval-episodes", "5")
-        procs["actor"] = start("actor", *common)
+        procs["actor"] = start("actor", *common, *(["--actor-id", "0"] if tls else []), user="actor-0" if tls else None)
         procs["replay"] = start("replay", *common)
         with contextlib.ExitStack() as stack:
             # The status role's file: it hears the run's stats (so the refusals below are not a dead network).

@@ -14,7 +14,7 @@ import time
 import pytest
 
 from common.config import ZenohConfig
-from common.messages import Episodes, Stats, key_episodes, key_stats
+from common.messages import Episodes, Stats, key_episodes_all, key_stats
 from common.transport import free_tcp_port, open_session
 from tests.conftest import wait_until
 
@@ -59,7 +59,7 @@ def test_a_late_actor_holds_current_weights_before_its_first_episode(tmp_path):
         # the watcher subscribes before actor 0 starts, so the first episode it records for actor 0 is actor 0's first
         with open_session(ZenohConfig(connect=[ep])) as watcher:
             subs = [watcher.declare_subscriber(key_stats("late", "learner"), on_stats),
-                    watcher.declare_subscriber(key_episodes("late"), on_episodes)]
+                    watcher.declare_subscriber(key_episodes_all("late"), on_episodes)]
             start("learner", "learner", *common, "--connect", ep)
             start("actor0", "actor", *common, "--connect", ep, "--actor-id", "0")  # feeds the learner
             wait_until(lambda: learner_version[0] >= 3, timeout=240, interval=0.2, what="the learner training")

@@ -150,13 +150,13 @@ def _attack(sessions: dict, run_id: str, learner_version: int, actor_version: in
     out, actor, learner, replay = (sessions[k] for k in ("outsider", "actor", "learner", "replay"))
     # The outsider, no credentials: its link is refused, none of this arrives.
     out.put(key_control(run_id), Control("stop", "outsider").encode())
-    out.put(key_episodes(run_id), _episodes(actions=np.full((1, T, ACT), 1e30, np.float32)))
+    out.put(key_episodes(run_id, 0), _episodes(actions=np.full((1, T, ACT), 1e30, np.float32)))
     # An actor's credentials doing the learner's job: access control drops it at the hub.
     actor.put(key_control(run_id), Control("stop", "an actor").encode())
     actor.put(key_control(run_id), Control("explode").encode())  # would count control.command.unknown
     actor.put(key_weights(run_id), _weights(learner_version + 1, max_action=2.0))  # would count max_action.mismatch
     # A buggy actor (the actor's credentials): episodes.
-    pub = _publisher(actor, key_episodes(run_id))
+    pub = _publisher(actor, key_episodes(run_id, 0))
     for _ in range(20):  # the measured attack: finite, well-formed, absurd
         pub.put(_episodes(actions=np.full((1, T, ACT), 1e30, np.float32)))
     for i in range(ABSURD):  # plausible shapes, |value| 9e3 < 1e4: only FetchReach's own ranges stop them

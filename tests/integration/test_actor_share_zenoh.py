@@ -59,7 +59,7 @@ class Flood:
     """Puts `eps` (renumbered each time, as a sender that gives up every earlier seq) flat out from `session`."""
 
     def __init__(self, session: zenoh.Session, eps: Episodes) -> None:
-        self.pub = session.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub = session.declare_publisher(key_episodes(RUN, eps.actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
         self.eps, self.sent, self.stop = eps, 0, threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
@@ -207,7 +207,7 @@ def test_absurd_episodes_from_an_insider_are_refused_by_reason_and_a_real_actors
         moving[:, 25:] += 0.1
         absurd.append(dataclasses.replace(honest[1], desired_goal=moving))
         absurd.append(dataclasses.replace(honest[1], achieved_goal=honest[1].achieved_goal + 0.05))
-        pub = run.session("actor").declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = run.session("actor").declare_publisher(key_episodes(RUN, honest[0].actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: pub.matching_status.matching, what="the insider's publisher to match")
         for e in absurd + honest:
             pub.put(e.encode())

@@ -11,7 +11,7 @@ import threading
 
 from actors.actor import ActorProcess
 from common.config import ZenohConfig, resolve
-from common.messages import Episodes, key_episodes
+from common.messages import Episodes, key_episodes, key_episodes_all
 from common.transport import free_tcp_port, open_session
 from replay_server.server import ReplayServer
 from replay_server.service import ReplayService
@@ -61,7 +61,7 @@ def test_every_seq_is_inserted_exactly_once_across_lost_acks_and_a_replay_restar
             e = Episodes.decode(sample.payload.to_bytes())
             put.append((e.seq, [_digest(o) for o in e.obs]))
 
-        sub = router.declare_subscriber(key_episodes(RUN), heard)
+        sub = router.declare_subscriber(key_episodes_all(RUN), heard)
         stack.callback(sub.undeclare)
         front = FrontEnd(ep, svc)
         stack.callback(lambda: front.close())
@@ -146,7 +146,7 @@ def test_a_forged_message_with_a_victims_id_and_sender_does_not_silence_it(fetch
         wait_until(lambda: victim.delivery.unacked.acked_upto >= 2, timeout=120, what="the victim's first acks")
         c = svc.senders.contiguous(0, victim.delivery.sender)
         tiny = make_episodes(1, 2, actor_id=0)  # another env's shape: fails validation
-        pub = attacker.declare_publisher(key_episodes(RUN))
+        pub = attacker.declare_publisher(key_episodes(RUN, 0))
         for seq in (2**62, c + 1, c + 2):
             pub.put(dataclasses.replace(tiny, sender=victim.delivery.sender, seq=seq).encode())
         wrong = Episodes.decode(dataclasses.replace(tiny, sender=victim.delivery.sender + 1, seq=1).encode())
@@ -172,12 +172,12 @@ def test_a_message_lost_in_the_middle_is_resent_at_once_not_forgotten(fetch):
     lost: list[int] = []
     insert = svc.insert_payload
 
-    def lossy(payload: bytes) -> bool:
+    def lossy(payload: bytes, key_actor: int | None = None) -> bool:
         e = Episodes.decode(payload)
         if e.seq == 3 and not lost:
             lost.append(e.seq)  # this one never reaches the replay server
             return False
-        return insert(payload)
+        return insert(payload, key_actor=key_actor)
 
     svc.insert_payload = lossy
     with _run_actor(cfgs, svc) as (actor, _, _):

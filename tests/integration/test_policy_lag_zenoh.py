@@ -25,7 +25,7 @@ def test_lag_is_the_learners_broadcast_version_minus_the_episodes(zenoh_pair, ti
     svc = ReplayService(tiny_spec, cfg, sparse_reward())
     server = ReplayServer(hub, RUN, svc, stats_every_s=0.2)
     learner_weights = other.declare_publisher(key_weights(RUN))  # the fake learner: weights only, no stats
-    episodes = other.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+    episodes = other.declare_publisher(key_episodes(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK)
     source = None
     try:
         wait_until(lambda: learner_weights.matching_status.matching and episodes.matching_status.matching,

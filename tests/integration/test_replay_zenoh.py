@@ -30,7 +30,7 @@ def test_exact_counts_in_and_bad_messages_rejected(zenoh_pair, tiny_spec):
     hub, other, _ = zenoh_pair
     server, svc = _server(hub, tiny_spec)
     try:
-        pub = other.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = other.declare_publisher(key_episodes(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK)
         _wait_matched(pub)
         n_msgs, per_msg = 40, 3
         for i in range(n_msgs):
@@ -52,7 +52,8 @@ def test_several_publisher_sessions(zenoh_pair, tiny_spec):
     server, svc = _server(hub, tiny_spec)
     try:
         with open_session(ZenohConfig(connect=[ep])) as a, open_session(ZenohConfig(connect=[ep])) as b:
-            pubs = [s.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK) for s in (a, b)]
+            pubs = [s.declare_publisher(key_episodes(RUN, j), congestion_control=zenoh.CongestionControl.BLOCK)
+                    for j, s in enumerate((a, b))]
             for p in pubs:
                 _wait_matched(p)
             for i in range(25):
@@ -153,7 +154,7 @@ def test_replay_server_survives_every_kind_of_junk(zenoh_pair, tiny_spec):
     try:
         from common.messages import key_control, key_sample
 
-        pub = other.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = other.declare_publisher(key_episodes(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK)
         _wait_matched(pub)
         for junk in (b"", b"\xc1", b"\x93\x01\x02", b"\x81\xa1v\x01"):
             pub.put(junk)

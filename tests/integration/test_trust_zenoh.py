@@ -103,14 +103,14 @@ def _deliver_and_listen(run: Run, outsider) -> None:
     subs = [outsider.declare_subscriber(k, lambda s: got.append(str(s.key_expr))) for k in (key_weights(RUN), key_stats(RUN, "replay"))]
 
     def outsider_tries() -> None:
-        outsider.put(key_episodes(RUN), make_episodes(2, run.spec.horizon).encode())
+        outsider.put(key_episodes(RUN, 0), make_episodes(2, run.spec.horizon).encode())
         outsider.put(key_control(RUN), Control("stop", "outsider").encode())
 
     outsider_tries()
     learner, actor = run.session("learner"), run.session("actor")
     actor_got: list[int] = []
     actor.declare_subscriber(key_weights(RUN), lambda s: actor_got.append(1))
-    pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = actor.declare_publisher(key_episodes(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK)
     wait_until(lambda: pub.matching_status.matching, what="the actor's publisher to match the replay server")
     pub.put(make_episodes(1, run.spec.horizon, seed=1).encode())
     wait_until(lambda: run.svc.buffer.episodes_inserted >= 1, what="the actor's episode")
@@ -200,7 +200,7 @@ def test_mutual_tls_admits_only_certificates_of_the_runs_ca(tmp_path, tiny_spec)
     subprocess.run([str(REPO / "deploy" / "make_test_ca.sh"), str(tmp_path / "other"), "actor"], check=True, capture_output=True)
     with Run(tmp_path, tiny_spec, tls=True) as run:
         actor = run.session("actor")
-        pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = actor.declare_publisher(key_episodes(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: pub.matching_status.matching, what="the TLS actor to match the replay server")
         pub.put(make_episodes(1, tiny_spec.horizon).encode())
         wait_until(lambda: run.svc.buffer.episodes_inserted == 1, what="an episode over TLS")
@@ -242,7 +242,7 @@ def test_deploy_configs_a_router_between_every_role(tmp_path, tiny_spec):
         svc = ReplayService(tiny_spec, ReplayConfig(min_size_to_sample=1, samples_per_insert=0.0), sparse_reward())
         server = ReplayServer(replay, RUN, svc, stats_every_s=0.2)
         stack.callback(server.close)
-        pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = actor.declare_publisher(key_episodes(RUN, 0), congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: pub.matching_status.matching, what="the actor's publisher to match through the router")
         pub.put(make_episodes(2, tiny_spec.horizon).encode())
         wait_until(lambda: svc.buffer.episodes_inserted == 2, what="episodes through the router")
@@ -378,7 +378,7 @@ def test_acks_reach_their_actor_and_only_the_replay_server_may_put_them(tmp_path
         other_heard: list[bytes] = []
         actor.declare_subscriber(key_ack(RUN, 1), lambda s: acks.append(Ack.decode(s.payload.to_bytes())))
         other_actor.declare_subscriber(key_ack(RUN, 2), lambda s: other_heard.append(s.payload.to_bytes()))
-        pub = actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = actor.declare_publisher(key_episodes(RUN, 1), congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: pub.matching_status.matching, what="the actor's publisher to match the replay server")
         eps = dataclasses.replace(make_episodes(1, tiny_spec.horizon, actor_id=1), sender=42, seq=1)
 
@@ -391,7 +391,7 @@ def test_acks_reach_their_actor_and_only_the_replay_server_may_put_them(tmp_path
         # another actor's credentials, the victim's id and sender, seq 2^62, a tiny invalid message: refused, no ack,
         # and the victim's next message is stored, not taken for a duplicate
         forged = dataclasses.replace(make_episodes(1, 2, actor_id=1), sender=42, seq=2**62)
-        other_pub = other_actor.declare_publisher(key_episodes(RUN), congestion_control=zenoh.CongestionControl.BLOCK)
+        other_pub = other_actor.declare_publisher(key_episodes(RUN, 1), congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: other_pub.matching_status.matching, what="the other actor's publisher to match")
         other_pub.put(forged.encode())
         wait_until(lambda: run.svc.rejections.count("episodes.seq.ahead") == 1, what="the forged message refused")
@@ -401,6 +401,6 @@ def test_acks_reach_their_actor_and_only_the_replay_server_may_put_them(tmp_path
         for _ in range(5):  # an actor may not forge acks for another one (it would make it forget its episodes)
             actor.put(key_ack(RUN, 2), Ack(2, 7, 10**6).encode())
         eps2 = dataclasses.replace(make_episodes(1, tiny_spec.horizon, actor_id=2), sender=7, seq=1)
-        pub.put(eps2.encode())  # the replay server's ack on the same key does reach actor 2
+        other_actor.put(key_episodes(RUN, 2), eps2.encode())  # the replay server's ack on the same key reaches actor 2
         wait_until(lambda: other_heard, what="the replay server's ack at actor 2")
         assert [Ack.decode(p) for p in other_heard] == [Ack(2, 7, 1, 1)]

@@ -15,7 +15,7 @@ import time
 from actors.actor import ActorProcess
 from actors.identity import AUTO_ACTOR_ID_MIN
 from common.config import resolve
-from common.messages import Episodes, key_alive, key_alive_all, key_episodes, key_weights
+from common.messages import Episodes, key_alive, key_alive_all, key_episodes_all, key_weights
 from learner.batch_source import InProcessBatchSource
 from learner.learner import Learner
 from replay_server.server import ReplayServer
@@ -44,7 +44,7 @@ class EpisodesSeen:
 
     def __init__(self, session) -> None:
         self.seen: list[tuple[int, int]] = []
-        self._sub = session.declare_subscriber(key_episodes(RUN), self._on)
+        self._sub = session.declare_subscriber(key_episodes_all(RUN), self._on)
 
     def _on(self, sample) -> None:
         e = Episodes.decode(sample.payload.to_bytes())

@@ -27,7 +27,7 @@ from common.messages import (
     Stats,
     Weights,
     key_alive_all,
-    key_episodes,
+    key_episodes_all,
     key_stats_all,
     key_weights,
 )
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     rec = Record()
     with open_session(ZenohConfig(connect=args.connect)) as session:
         subs = [
-            session.declare_subscriber(key_episodes(args.run_id), rec.on_episodes),
+            session.declare_subscriber(key_episodes_all(args.run_id), rec.on_episodes),
             session.declare_subscriber(key_weights(args.run_id), rec.on_weights),
             session.declare_subscriber(key_stats_all(args.run_id), rec.on_stats),
             session.liveliness().declare_subscriber(key_alive_all(args.run_id), rec.on_alive, history=True),

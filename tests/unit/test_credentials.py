@@ -96,6 +96,36 @@ def test_tls_gives_each_role_the_ca_and_its_own_key_pair_only_the_routers_for_se
 
 
 
+@pytest.mark.parametrize("tls", [False, True], ids=["passwords", "tls"])
+def test_actors_n_issues_each_actor_its_own_directory_bound_to_its_id(tmp_path, tls):
+    if tls:
+        require_tool("openssl", "COOP_REQUIRE_OPENSSL", "coop credentials --tls makes the CA with it")
+    out = tmp_path / "creds"
+    assert main(["credentials", "--run-id", "r1", "--out", str(out), "--actors", "3", *(["--tls"] if tls else [])]) == 0
+    users = ["actor-0", "actor-1", "actor-2"]
+    assert {p.name for p in out.iterdir()} == {*DEPLOYED_ROLES, *users, "README.txt"}
+    pw = _passwords(out)
+    assert set(pw) == {*ROLES, *users} and len(set(pw.values())) == len(pw)
+    for k, user in enumerate(users):
+        d = out / user
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700
+        assert {p.name for p in d.iterdir()} == {f"{user}.json5", *({"ca.crt", f"{user}.crt", f"{user}.key"} if tls else ())}
+        text = (d / f"{user}.json5").read_text()
+        assert [u for u, p in pw.items() if p in text] == [user]  # its own password only
+        assert f"--actor-id {k} --zenoh-config" in text  # the command it runs with, in its comment
+        cfg = _json5(d / f"{user}.json5")
+        assert cfg["transport"]["auth"]["usrpwd"] == {"user": user, "password": pw[user]}
+        if tls:
+            assert re.search(rf"Subject: CN\s?=\s?{user}\n", _cert(d / f"{user}.crt"))
+            assert cfg["transport"]["link"]["tls"]["connect_certificate"] == f"{d}/{user}.crt"
+    acl = _json5(out / "router" / "router.json5")["access_control"]
+    assert {s["id"] for s in acl["subjects"]} >= {f"{u}-by-{w}" for u in users for w in ("username", "cert")}
+    assert "--actor-id K" in (out / "README.txt").read_text()
+    # fewer actors with --force: the directories of the ones no longer issued are gone
+    assert main(["credentials", "--run-id", "r1", "--out", str(out), "--actors", "1", "--force"]) == 0
+    assert {p.name for p in out.iterdir()} == {*DEPLOYED_ROLES, "actor-0", "README.txt"}
+
+
 def test_existing_credentials_are_replaced_only_with_force(tmp_path, capsys):
     out = tmp_path / "creds"
     assert main(["credentials", "--run-id", "r1", "--out", str(out)]) == 0
@@ -118,6 +148,7 @@ def test_existing_credentials_are_replaced_only_with_force(tmp_path, capsys):
     (["--run-id", "r", "--out", "D", "--connect", "h:7447"], "--connect"),
     (["--run-id", "r", "--out", "D", "--mount", "relative/dir"], "--mount"),
     (["--run-id", "r", "--out", "D", "--days", "0"], "--days"),
+    (["--run-id", "r", "--out", "D", "--actors", "-1"], "--actors"),
 ])
 def test_bad_flags_are_one_line_errors_naming_the_flag(tmp_path, capsys, argv, flag):
     argv = [str(tmp_path / a) if a == "D" else a for a in argv]

@@ -295,15 +295,19 @@ def test_every_coop_flag_in_deploy_exists():
     assert {argv[1] for where, argv, _ in commands if where.startswith("deploy/systemd/coop-")} == set(ROLES)
 
 
-def test_actors_take_no_actor_id():
-    """Scaled actors (compose --scale, Deployment replicas, srun tasks, coop-actor@N) are identical copies:
-    `coop actor` picks its own id (issue 15), so a fixed --actor-id would give them all the same one."""
-    actors = [compose_commands()["actor"], k8s_commands()["coop-actor"], unit_commands()["coop-actor@.service"]]
+def test_scaled_actors_take_no_actor_id_numbered_ones_their_instance():
+    """Scaled actors (compose --scale, Deployment replicas, srun tasks) are identical copies with the shared actor
+    role: `coop actor` picks its own id (issue 15), so a fixed --actor-id would give them all the same one. A systemd
+    instance coop-actor@K is numbered: actor K, with actor-K's own credentials (`coop credentials --actors N`)."""
+    actors = [compose_commands()["actor"], k8s_commands()["coop-actor"]]
     sbatch = commands_in_text((DEPLOY / "slurm" / "coop.sbatch").read_text())
     actors += [argv for argv, complete in sbatch if argv[1] == "actor" and complete]
-    assert len(actors) == 4
+    assert len(actors) == 3
     for argv in actors:
         assert "--actor-id" not in argv, argv
+    unit = unit_commands()["coop-actor@.service"]
+    assert unit[unit.index("--actor-id") + 1] == "%i"
+    assert unit[unit.index("--zenoh-config") + 1] == "/etc/coop-rl/credentials/actor-%i/actor-%i.json5"
 
 
 # ------------------------------------------------------------------------------------------------------- compose
@@ -778,11 +782,27 @@ def test_k8s_starts_authenticated_each_pod_mounting_its_own_roles_secret_only(cr
         assert line in text and "--mount " + MOUNT in text
 
 
-def test_systemd_starts_authenticated_each_unit_reading_its_own_role_only(credentials):
+def test_systemd_starts_authenticated_each_unit_reading_its_own_role_only(credentials, tmp_path):
     env = _env_file()
     cmds = unit_commands()
     dirs = ("router", "replay", "learner", "actor", "status", "ca-private")
+    # coop-actor@K: actor K's own credentials (`coop credentials --actors N`), and nothing else of the directory
+    from coop.cli import main
+
+    per_actor = tmp_path / "credentials"
+    assert main(["credentials", "--run-id", "push1", "--out", str(per_actor), "--actors", "3"]) == 0
+    service = read_unit(DEPLOY / "systemd" / "coop-actor@.service")["Service"]
+    words = shlex.split(re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: env[m.group(1) or m.group(2)], service["ExecStart"]))
+    argv = as_coop_argv(words)
+    assert argv[argv.index("--zenoh-config") + 1] == f"{SYSTEMD_CREDENTIALS}/actor-%i/actor-%i.json5"
+    assert "InaccessiblePaths" not in service and service["TemporaryFileSystem"] == f"{SYSTEMD_CREDENTIALS}:ro"
+    assert service["BindReadOnlyPaths"] == f"-{SYSTEMD_CREDENTIALS}/actor-%i"
+    instance = [w.replace("%i", "2").replace(SYSTEMD_CREDENTIALS, str(per_actor)) for w in argv]
+    _assert_authenticated(instance, "actor-2", Path(instance[instance.index("--zenoh-config") + 1]), "coop-actor@2")
+    assert instance[instance.index("--actor-id") + 1] == "2"
     for path in UNITS:
+        if path.name == "coop-actor@.service":
+            continue
         service = read_unit(path)["Service"]
         exec_start = service["ExecStart"]
         words = shlex.split(re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: env[m.group(1) or m.group(2)], exec_start))
@@ -823,7 +843,7 @@ def test_slurm_starts_authenticated_with_credentials_made_in_the_run_directory(t
     for role in ROLES:
         _assert_authenticated(["coop", role, "--listen", "tcp/0.0.0.0:7447"], role, creds / role / f"{role}.json5", "sbatch")
     router = (creds / "router" / "router.json5").read_text()
-    assert '"coop/lift1/episodes"' in router  # the run's own access control
+    assert '"coop/lift1/episodes/*"' in router  # the run's own access control
     assert "tcp/gpu001:7447" in (creds / "actor" / "actor.json5").read_text()  # where the actors' nodes reach it
     # the fixed TLS files (COOP_TLS, with deploy/make_test_ca.sh's certificates) as before; an open run, said so
     assert _sbatch_setup(tmp_path / "t", COOP_TLS="1") == [f"deploy/zenoh/{r}.json5" for r in ROLES] + ["--no-open-run"]

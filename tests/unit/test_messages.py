@@ -20,6 +20,7 @@ from common.messages import (
     key_ack,
     key_alive,
     key_episodes,
+    key_episodes_all,
     key_weights,
     key_weights_latest,
     new_incarnation,
@@ -124,13 +125,14 @@ def test_request_and_control_validation():
 
 
 def test_keys_are_namespaced_by_run_id():
-    assert key_episodes("r1") == "coop/r1/episodes"
+    assert key_episodes("r1", 3) == "coop/r1/episodes/3"
+    assert key_episodes_all("r1") == "coop/r1/episodes/*"
     assert key_weights("r2") == "coop/r2/weights"
     assert key_alive("r1", "actor", 3) == "coop/r1/alive/actor/3"
     assert key_ack("r1", 3) == "coop/r1/ack/3"
     for bad in ("", "a/b", "x*"):
         with pytest.raises(ValueError, match="run_id"):
-            key_episodes(bad)
+            key_episodes(bad, 0)
 
 
 # ------------------------------------------------------------------------------- nothing but MessageError escapes

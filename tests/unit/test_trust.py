@@ -10,7 +10,7 @@ import pytest
 
 from common.config import ZenohConfig
 from common.transport import zenoh_config
-from common.trust import ROLES, access_control, deploy_files, write_private
+from common.trust import ROLES, access_control, actor_users, deploy_files, write_private
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -31,7 +31,7 @@ def test_access_control_allows_each_role_its_grants_only():
         return {k for rid in by_subject[f"{role}-by-username"] for k in rules[rid]["key_exprs"]
                 if rules[rid]["flows"] == [flow] and message in rules[rid]["messages"]}
 
-    assert allowed("actor", "ingress", "put") == {"coop/r1/episodes", "coop/r1/stats/actor/*"}
+    assert allowed("actor", "ingress", "put") == {"coop/r1/episodes/*", "coop/r1/stats/actor/*"}
     assert allowed("learner", "ingress", "put") == {"coop/r1/weights", "coop/r1/control", "coop/r1/stats/learner/0"}
     assert allowed("learner", "ingress", "query") == {"coop/r1/sample"}
     assert allowed("actor", "ingress", "query") == {"coop/r1/weights/latest"}  # the newest weights, nothing else
@@ -65,6 +65,41 @@ def test_access_control_allows_each_role_its_grants_only():
     assert "coop/r1/ack/*" in allowed("actor", "egress", "put")
     assert "coop/r1/ack/*" in allowed("replay", "egress", "declare_subscriber")  # its puts find the subscribers
     assert {s["id"] for s in acl["subjects"]} == {f"{r}-by-{k}" for r in ROLES for k in ("username", "cert")}
+
+
+def test_per_actor_users_get_the_actor_roles_grants_for_their_own_id_only():
+    acl = access_control("r1", actors=3)
+    assert actor_users(3) == ["actor-0", "actor-1", "actor-2"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert len(rules) == len(acl["rules"])  # rule ids unique
+    by_subject = {s: p["rules"] for p in acl["policies"] for s in p["subjects"]}
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["actor-1-by-username"] == {"id": "actor-1-by-username", "usernames": ["actor-1"]}
+    assert subjects["actor-1-by-cert"] == {"id": "actor-1-by-cert", "cert_common_names": ["actor-1"]}
+
+    def grants(subject: str) -> set[tuple[str, str, str]]:
+        return {(f, m, k) for rid in by_subject[subject] for f in rules[rid]["flows"] for m in rules[rid]["messages"]
+                for k in rules[rid]["key_exprs"]}
+
+    shared = grants("actor-by-username")
+    for k in range(3):
+        own = grants(f"actor-{k}-by-username")
+        assert own == grants(f"actor-{k}-by-cert")
+        # the shared role's grants, each actor's own keys for id K in place of '*', and no claims
+        expected = {(f, m, key.replace("claim/actor/*/*", "").replace("/*", f"/{k}")
+                     if (f, m) in {("ingress", "put"), ("ingress", "liveliness_token"), ("egress", "put")}
+                     or (f, m, key) == ("ingress", "declare_subscriber", "coop/r1/ack/*") else key)
+                    for f, m, key in shared if "claim" not in key}
+        assert own == expected, own ^ expected
+        put = {key for f, m, key in own if (f, m) == ("ingress", "put")}
+        assert put == {f"coop/r1/episodes/{k}", f"coop/r1/stats/actor/{k}"}
+        assert {key for f, m, key in own if (f, m) == ("ingress", "liveliness_token")} == {f"coop/r1/alive/actor/{k}"}
+        assert f"coop/r1/ack/{k}" in {key for f, m, key in own if (f, m) == ("ingress", "declare_subscriber")}
+        assert not any("ack/*" in key for f, m, key in own)
+        # what an actor only hears of stays the role's: the replay server's subscription to every actor's episodes
+        assert ("egress", "declare_subscriber", "coop/r1/episodes/*") in own
+    base = access_control("r1")["rules"]
+    assert acl["rules"][:len(base)] == base  # the roles' rules as without per-actor users
 
 
 def test_private_files_are_owner_only(tmp_path):

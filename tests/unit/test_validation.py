@@ -7,10 +7,21 @@ import pytest
 
 from common.config import ReplayConfig
 from common.envs import EnvSpec
-from common.messages import Batches, Episodes, MessageError, ReplayStatus, Stats, new_incarnation
+from common.messages import (
+    MAX_ACTOR_ID,
+    Batches,
+    Episodes,
+    MessageError,
+    ReplayStatus,
+    Stats,
+    key_alive,
+    key_episodes,
+    new_incarnation,
+)
 from common.validation import (
     MAX_INCARNATION_LEAD_S,
     MAX_VERSION_JUMP,
+    actor_ident,
     check_batches,
     check_episodes,
     check_weights,
@@ -135,6 +146,24 @@ def test_service_bounds_episode_versions_by_the_learners(tiny_spec):
     assert svc.insert_payload(e.encode())
     assert svc.rejections.counts() == {"episodes.policy_version.ahead": 1}
     assert svc.stats_values()["rejected.episodes.policy_version.ahead"] == 1
+
+
+def test_actor_ident_of_alive_and_episodes_keys():
+    assert actor_ident(key_alive("r", "actor", 7)) == 7 and actor_ident(key_episodes("r", 12)) == 12
+    assert actor_ident(key_episodes("r", MAX_ACTOR_ID)) == MAX_ACTOR_ID
+    for bad in ("coop/r/episodes", "coop/r/episodes/-1", "coop/r/episodes/x", "coop/r/episodes/\u0661",
+                f"coop/r/episodes/{MAX_ACTOR_ID + 1}"):
+        with pytest.raises(MessageError) as e:
+            actor_ident(bad)
+        assert e.value.reason == "ident.range"
+
+
+def test_service_rejects_episodes_whose_actor_id_is_not_their_keys(tiny_spec):
+    svc = ReplayService(tiny_spec, ReplayConfig(min_size_to_sample=1, samples_per_insert=0), sparse_reward())
+    e = make_episodes(1, tiny_spec.horizon, actor_id=3)
+    assert not svc.insert_payload(e.encode(), key_actor=4)
+    assert svc.insert_payload(e.encode(), key_actor=3) and svc.insert_payload(e.encode())  # None: not checked
+    assert svc.rejections.counts() == {"episodes.key.mismatch": 1} and svc.buffer.episodes_inserted == 2
 
 
 def test_spoofed_insert_allowed_is_rejected_by_the_actor_callback():
