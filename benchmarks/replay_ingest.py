@@ -76,13 +76,20 @@ def touch(service) -> None:
         a.fill(0.0)
 
 
+def _unbounded_config():
+    """The server under test with no flow control and no per-actor bucket (ReplayConfig.actor_env_steps_per_s 0): its
+    producers send one actor id's messages flat out on purpose; the benchmark measures the server's ingest."""
+    from common.config import ReplayConfig
+
+    return ReplayConfig(samples_per_insert=0.0, actor_env_steps_per_s=0.0)
+
+
 def in_process(spec, rfn, eps, payload, messages: int) -> tuple[float, float]:
     """(insert transitions/s, insert_payload transitions/s) for `messages` messages into a fresh, touched service."""
-    from common.config import ReplayConfig
     from replay_server.service import ReplayService
 
     per = eps.n * eps.horizon
-    svc = ReplayService(spec, ReplayConfig(samples_per_insert=0.0), rfn)
+    svc = ReplayService(spec, _unbounded_config(), rfn)
     touch(svc)
     t0 = time.monotonic()
     for _ in range(messages):
@@ -103,7 +110,6 @@ def over_zenoh(
 ) -> dict:
     """Alternating rounds: in-process baseline, then K publishers into a live server over `link` (tcp, tls).
     Medians over the rounds."""
-    from common.config import ReplayConfig
     from common.transport import open_session
     from replay_server.server import ReplayServer
     from replay_server.service import ReplayService
@@ -114,7 +120,7 @@ def over_zenoh(
     run_id = bench_run_id(NAME) + f"-{link}-{'shm' if shared_memory else 'socket'}"
     listen, connect = link_cfgs(link, shared_memory, tls_dir)
     zen, zen_cpu, base, base_payload = [], [], [], []
-    service = ReplayService(spec, ReplayConfig(samples_per_insert=0.0), rfn)
+    service = ReplayService(spec, _unbounded_config(), rfn)
     touch(service)
     with open_session(listen) as session, Children() as children:
         server = ReplayServer(session, run_id, service, stats_every_s=1.0)
