@@ -150,14 +150,20 @@ def test_sbatch_recipe_runs_authenticated_to_0_9_on_a_real_scheduler(cluster, tm
     wait_for_job(lambda: f"[router] listening on tls/0.0.0.0:{port}" in output(), 180, "the job's router")
     # While it runs: its replay server, learner and actor, each a TLS client of the router with its role's
     # certificate, are seen through the router by an operator's `coop status` (the status certificate).
-    status = subprocess.run([sys.executable, "-m", "coop", "status", "--once", "--json", "--timeout", "120",
-                             "--run-id", f"slurm-{job}", "--mode", "client", "--connect", f"tls/localhost:{port}",
-                             "--zenoh-config", "deploy/zenoh/status.json5"], cwd=sub, env=env, capture_output=True,
-                            text=True, timeout=180)
-    assert status.returncode == 0, status.stdout[-2000:] + status.stderr[-2000:] + output()[-3000:]
-    seen = json.loads(status.stdout.strip().splitlines()[-1])
-    assert seen["learner"]["alive"] and seen["replay"]["alive"], seen
-    assert [a["alive"] for a in seen["actors"]] == [True], seen["actors"]
+    seen: dict = {}
+
+    def all_seen_alive() -> bool:
+        status = subprocess.run([sys.executable, "-m", "coop", "status", "--once", "--json", "--timeout", "120",
+                                 "--run-id", f"slurm-{job}", "--mode", "client", "--connect", f"tls/localhost:{port}",
+                                 "--zenoh-config", "deploy/zenoh/status.json5"], cwd=sub, env=env, capture_output=True,
+                                text=True, timeout=180)
+        assert status.returncode == 0, status.stdout[-2000:] + status.stderr[-2000:] + output()[-3000:]
+        seen.update(json.loads(status.stdout.strip().splitlines()[-1]))
+        return bool(seen["learner"]["alive"] and seen["replay"]["alive"]
+                    and [a["alive"] for a in seen["actors"]] == [True])
+
+    # one view may come before the actor's liveliness token reached it (seen once: its stats 0.02 s old, alive False)
+    wait_for_job(all_seen_alive, 240, "coop status seeing the learner, the replay server and one actor alive")
     # and the router admits nobody else: plain TCP, or TLS without a certificate of the run's CA
     no_cert = sub / "no_cert.json5"
     no_cert.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [f"tls/localhost:{port}"]},
