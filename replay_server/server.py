@@ -50,7 +50,7 @@ class ReplayServer:
         self.stats_every_s = stats_every_s
         self.stop_event = threading.Event()
         self.rejections = service.rejections
-        self.episode_messages = 0
+        self.episode_messages = 0  # heard (on arrival, before the insert); stats carry the service's, counted with it
         self.episodes_via_shm = 0  # of those, how many arrived in Zenoh shared memory
         cfg = service.cfg
         # Bounded work per request: the run's learner asks for at most this; bigger requests are refused unserved.
@@ -166,7 +166,6 @@ class ReplayServer:
     def publish_stats(self) -> None:
         values = self.service.stats_values()
         values["bad_requests"] = self.bad_requests
-        values["episode_messages"] = self.episode_messages
         values["episodes_via_shm"] = self.episodes_via_shm
         values["acks_sent"] = self.acks_sent
         self._stats_pub.put(Stats("replay", "0", values).encode())

@@ -56,8 +56,10 @@ class ReplayService:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
-        # Taken by inserts (before _lock) and by a snapshot's copy, which so holds off inserts but never sampling.
-        self._insert_lock = threading.Lock()
+        # Taken by inserts (before _lock), by a snapshot's copy, which so holds off inserts but never sampling, and by
+        # stats_values (the counts read together). Reentrant: an insert that changes the flow publishes stats at once
+        # (`_emit_flow` -> the server's publish_stats -> stats_values), in the inserting thread.
+        self._insert_lock = threading.RLock()
         self.stats_extras: list[Callable[[], dict]] = []  # more values for stats (e.g. the snapshotter's)
         self._closed = False
         self.inserted = 0  # transitions
@@ -95,6 +97,9 @@ class ReplayService:
         self.owner_idle_s = OWNER_IDLE_S
         self.seqs_given_up = 0  # seqs skipped over: given up by their actors, never received
         self.duplicate_messages = 0
+        # episode messages handled (inserted, duplicate or rejected), counted under _insert_lock with their outcome,
+        # so stats (read under it) never show a message whose episodes are not counted yet
+        self.episode_messages = 0
         self.episodes_duplicate = 0
         self.episode_gaps = 0
         self.started = time.monotonic()
@@ -229,12 +234,15 @@ class ReplayService:
         acknowledged (`on_ack`: the contiguous seq and this one), so a forged or broken message never makes an actor
         forget what it holds, and one its actor sent in vain is resent."""
         ack = None
+        counted = False
         try:
             eps = Episodes.decode(payload, max_bytes=int(self.cfg.max_message_mb * 1024 * 1024))
             if key_actor is not None and eps.actor_id != key_actor:
                 raise MessageError(f"key: actor {eps.actor_id}'s episodes came on actor {key_actor}'s key",
                                    reason="key.mismatch")
             with self._insert_lock:
+                self.episode_messages += 1
+                counted = True
                 arrival = None
                 if eps.seq:
                     arrival = self.senders.classify(eps.actor_id, eps.sender, eps.seq)
@@ -268,6 +276,9 @@ class ReplayService:
         except Exception as e:  # noqa: BLE001 - one message must not take the server down
             self.rejections.reject("episodes", "internal", f"{type(e).__name__}: {e}")
         finally:
+            if not counted:  # rejected before the lock (undecodable, another actor's key)
+                with self._insert_lock:
+                    self.episode_messages += 1
             if ack is not None and self.on_ack is not None:
                 try:
                     self.on_ack(ack)
@@ -471,12 +482,17 @@ class ReplayService:
             self._rng.bit_generator.state = state
 
     def stats_values(self) -> dict:
-        """Everything `coop status` shows about the replay server."""
-        s = self.status()
-        elapsed = max(1e-9, time.monotonic() - self.started)
+        """Everything `coop status` shows about the replay server; its counts read together, under the insert lock (a
+        message is counted with its episodes or not at all)."""
         extras: dict = {}
         for fn in self.stats_extras:
             extras.update(fn())
+        with self._insert_lock:
+            return self._stats_values_locked(extras)
+
+    def _stats_values_locked(self, extras: dict) -> dict:
+        s = self.status()
+        elapsed = max(1e-9, time.monotonic() - self.started)
         return {
             **{k: v for k, v in s.to_dict().items() if not k.startswith("lag_")},  # windows travel with batches only
             "bytes": self.buffer.nbytes,
@@ -486,6 +502,7 @@ class ReplayService:
             "last_reject_reason": self.last_reject_reason[:500],
             "learner_version": self.learner_version,
             "duplicate_messages": self.duplicate_messages,
+            "episode_messages": self.episode_messages,
             "episodes_duplicate": self.episodes_duplicate,
             "episode_gaps": self.episode_gaps,
             "seqs_given_up": self.seqs_given_up,
