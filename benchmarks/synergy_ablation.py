@@ -19,8 +19,12 @@ The summary reads only those directories: per arm, env steps to 25 / 50 / 80% ev
 over seeds; a seed that never got there counts as not reached), the final fresh-episode success (median over seeds,
 each seed's Wilson interval, and the arm's pooled Wilson interval), and the area under the success curve (mean
 evaluation success over [0, budget], step-interpolated); a plot of each arm's mean curve with its min-max band
-(ablation.png beside the runs, e.g. docs/data/twoarm/ablation/ablation.png). Last line: value = joint's median final success, baseline = extrinsic's, `arms` ->
-per-arm figures (among them `final_success_median`) and `verdict`, one sentence.
+(ablation.png beside the runs, e.g. docs/data/twoarm/ablation/ablation.png); for joint against extrinsic and against
+constant, the difference of the means over seeds in final success and in area under the curve, each with a 95%
+interval from a bootstrap over seeds (and, for final success, over each seed's episodes too). Last line: value =
+joint's median final success, baseline = extrinsic's, `arms` -> per-arm figures (among them `final_success_median`),
+`differences`, and `verdict`, one sentence: the protocol's rule as frozen at 21efcda (pooled Wilson intervals
+disjoint or not), followed by the bootstrap differences (added 2026-12-24, after four runs were kept).
 """
 
 from __future__ import annotations
@@ -104,7 +108,57 @@ def arm_figures(runs: list[dict], budget: float) -> dict:
     k, n = sum(r["eval"]["successes"] for r in runs), sum(r["eval"]["episodes"] for r in runs)
     out["final_success_pooled"] = k / n if n else float("nan")
     out["final_success_pooled_ci"] = list(wilson(k, n))
-    out["auc"] = spread([area_under(r["curve"], budget) for r in runs])
+    out["final_counts"] = [[r["eval"]["successes"], r["eval"]["episodes"]] for r in runs]
+    out["auc_values"] = [area_under(r["curve"], budget) for r in runs]
+    out["auc"] = spread(out["auc_values"])
+    return out
+
+
+def bootstrap_difference(a: list[float], b: list[float], a_episodes: list[int] | None = None,
+                         b_episodes: list[int] | None = None, resamples: int = 10_000, seed: int = 0) -> dict:
+    """Mean over seeds of arm a minus that of arm b, with a 95% percentile interval from a two-level bootstrap:
+    each resample draws each arm's seeds with replacement and then, where the values are success rates on
+    `*_episodes` episodes, each drawn seed's successes again (binomial), so the interval holds both the spread
+    between seeds and the evaluation's own noise. With one seed in an arm only the latter is in it (`seeds` says
+    how many there were); without episodes (the area under the curve) an arm with one seed gives no interval (NaN).
+    Fixed `seed`: the same runs give the same interval."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+
+    def means(values: list[float], episodes: list[int] | None) -> Any:
+        v = np.asarray(values, dtype=float)
+        idx = rng.integers(0, len(v), size=(resamples, len(v)))
+        drawn = v[idx]
+        if episodes is not None:
+            n = np.asarray(episodes)[idx]
+            drawn = rng.binomial(n, drawn) / n
+        return drawn.mean(axis=1)
+
+    if not a or not b or (a_episodes is None and min(len(a), len(b)) < 2):
+        # no values, or a seed-only resample of a single seed: no interval to give (a zero-width one would mislead)
+        nan = float("nan")
+        return {"difference": float(np.mean(a) - np.mean(b)) if a and b else nan, "ci": [nan, nan],
+                "seeds": [len(a), len(b)]}
+    d = means(a, a_episodes) - means(b, b_episodes)
+    lo, hi = np.percentile(d, [2.5, 97.5])
+    return {"difference": float(np.mean(a) - np.mean(b)), "ci": [float(lo), float(hi)], "seeds": [len(a), len(b)]}
+
+
+def differences(arms: dict[str, dict], pairs: tuple[tuple[str, str], ...] = (("joint", "extrinsic"),
+                                                                              ("joint", "constant"))) -> dict:
+    """Per pair present (a, b): a - b in mean final success (seeds and episodes resampled) and in the area under the
+    curve (seeds resampled), each with its 95% bootstrap interval."""
+    out = {}
+    for a, b in pairs:
+        if a not in arms or b not in arms or "final_counts" not in arms[a] or "final_counts" not in arms[b]:
+            continue
+        fa, fb = arms[a]["final_counts"], arms[b]["final_counts"]
+        out[f"{a}-{b}"] = {
+            "final_success": bootstrap_difference([k / n for k, n in fa], [k / n for k, n in fb],
+                                                  [n for _, n in fa], [n for _, n in fb]),
+            "auc": bootstrap_difference(arms[a]["auc_values"], arms[b]["auc_values"]),
+        }
     return out
 
 
@@ -127,7 +181,13 @@ def verdict(arms: dict[str, dict]) -> str:
     if "constant" in arms:
         parts.append(compare("joint", "constant"))
     n = min(len(a["seeds"]) for a in arms.values())
-    return f"Final fresh-episode success, pooled over seeds (n >= {n} per arm): " + "; ".join(parts) + "."
+    text = f"Final fresh-episode success, pooled over seeds (n >= {n} per arm): " + "; ".join(parts)
+    diffs = [f"{pair.replace('-', ' - ')} {d['final_success']['difference']:+.2f} "
+             f"[{d['final_success']['ci'][0]:+.2f}, {d['final_success']['ci'][1]:+.2f}]"
+             for pair, d in differences(arms).items()]
+    if diffs:
+        text += "; mean difference over seeds (95% bootstrap over seeds and episodes): " + ", ".join(diffs)
+    return text + "."
 
 
 # ---------------------------------------------------------------------------------------------------- the runs
@@ -264,12 +324,18 @@ def summarise(by_arm: dict[str, list[dict]], plot_path: Path | None = None) -> d
     if plot_path is not None:
         plot(by_arm, budget, plot_path)
         say(NAME, f"plot: {plot_path}")
+    diffs = differences(arms)
+    for pair, d in diffs.items():
+        f, a = d["final_success"], d["auc"]
+        say(NAME, f"{pair:>16}: final success {f['difference']:+.3f} [{f['ci'][0]:+.3f}, {f['ci'][1]:+.3f}], "
+                  f"area under the curve {a['difference']:+.3f} [{a['ci'][0]:+.3f}, {a['ci'][1]:+.3f}] "
+                  f"(mean over seeds {f['seeds'][0]} vs {f['seeds'][1]}, 95% bootstrap)")
     text = verdict(arms)
     say(NAME, "verdict: " + text)
     joint = arms.get("joint", {}).get("final_success_median", float("nan"))
     extrinsic = arms.get("extrinsic", {}).get("final_success_median", float("nan"))
     return {"value": joint, "baseline": extrinsic, "unit": "median final success on 100 fresh episodes",
-            "arms": arms, "verdict": text, "budget": budget, "code_versions": versions}
+            "arms": arms, "differences": diffs, "verdict": text, "budget": budget, "code_versions": versions}
 
 
 def run(quick: bool = False, seeds: list[int] | None = None, arms: list[str] | None = None,

@@ -91,3 +91,33 @@ def test_the_command_summarises_kept_runs_without_training(kept):
     assert last["bench"] == "synergy_ablation" and set(last["arms"]) == {"extrinsic", "joint", "constant"}
     assert last["arms"]["joint"]["final_success_median"] == pytest.approx(0.82)
     assert isinstance(last["verdict"], str) and last["verdict"]
+
+
+def test_bootstrap_difference_holds_seed_spread_and_episode_noise():
+    from benchmarks.synergy_ablation import bootstrap_difference
+
+    # one seed each, 100 episodes: only the episodes' noise; about +-0.13 around 0.1 for 0.3 vs 0.2
+    one = bootstrap_difference([0.3], [0.2], [100], [100])
+    assert one["difference"] == pytest.approx(0.1) and one["seeds"] == [1, 1]
+    assert -0.05 < one["ci"][0] < 0.0 < 0.2 < one["ci"][1] < 0.25
+    # the same means, but seeds spread widely: the interval must widen
+    spread = bootstrap_difference([0.1, 0.3, 0.5], [0.0, 0.2, 0.4], [100] * 3, [100] * 3)
+    assert spread["difference"] == pytest.approx(0.1)
+    assert spread["ci"][1] - spread["ci"][0] > one["ci"][1] - one["ci"][0]
+    # a clear difference excludes 0; the same runs give the same interval
+    clear = bootstrap_difference([0.8, 0.85, 0.82], [0.2, 0.25, 0.22], [100] * 3, [100] * 3)
+    assert clear["ci"][0] > 0.5 and clear == bootstrap_difference([0.8, 0.85, 0.82], [0.2, 0.25, 0.22], [100] * 3,
+                                                                   [100] * 3)
+    # values without episodes (area under the curve) and one seed: no interval rather than a zero-width one
+    auc = bootstrap_difference([0.18], [0.13, 0.127])
+    assert auc["difference"] == pytest.approx(0.18 - 0.1285) and all(math.isnan(x) for x in auc["ci"])
+
+
+def test_the_summary_reports_differences_with_intervals(kept):
+    out = summarise(collect(kept))
+    d = out["differences"]["joint-extrinsic"]
+    assert d["final_success"]["difference"] == pytest.approx(0.82 - 0.17)
+    assert d["final_success"]["ci"][0] > 0.5 and d["auc"]["ci"][0] > 0  # joint ahead by far in the fake runs
+    c = out["differences"]["joint-constant"]["final_success"]
+    assert c["ci"][0] < c["difference"] < c["ci"][1]
+    assert "joint - extrinsic +0.65" in out["verdict"]
