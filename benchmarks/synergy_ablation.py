@@ -17,7 +17,8 @@ eval.json is finished and is not trained again, so a protocol may be run over se
 
 The summary reads only those directories: per arm, env steps to 25 / 50 / 80% evaluation success (median and range
 over seeds; a seed that never got there counts as not reached), the final fresh-episode success (median over seeds,
-each seed's Wilson interval, and the arm's pooled Wilson interval), and the area under the success curve (mean
+each seed's Wilson interval, the arm's pooled Wilson interval, and how its episodes ended: success,
+reached_then_lost, moved_not_reached, not_moved), and the area under the success curve (mean
 evaluation success over [0, budget], step-interpolated); a plot of each arm's mean curve with its min-max band
 (ablation.png beside the runs, e.g. docs/data/twoarm/ablation/ablation.png); for joint against extrinsic and against
 constant, the difference of the means over seeds in final success and in area under the curve, each with a 95%
@@ -109,6 +110,12 @@ def arm_figures(runs: list[dict], budget: float) -> dict:
     out["final_success_pooled"] = k / n if n else float("nan")
     out["final_success_pooled_ci"] = list(wilson(k, n))
     out["final_counts"] = [[r["eval"]["successes"], r["eval"]["episodes"]] for r in runs]
+    # how the final policy's fresh episodes ended, summed over seeds (common.evaluation.OUTCOMES; absent: not recorded)
+    outcomes: dict[str, int] = {}
+    for r in runs:
+        for key, count in (r["eval"].get("outcomes") or {}).items():
+            outcomes[key] = outcomes.get(key, 0) + int(count)
+    out["final_outcomes"] = outcomes
     out["auc_values"] = [area_under(r["curve"], budget) for r in runs]
     out["auc"] = spread(out["auc_values"])
     return out
@@ -317,6 +324,9 @@ def summarise(by_arm: dict[str, list[dict]], plot_path: Path | None = None) -> d
         say(NAME, f"{arm:>10}: seeds {f['seeds']}; final success {', '.join(f'{x:.2f}' for x in f['final_success'])} "
                   f"(median {f['final_success_median']:.2f}; pooled {f['final_success_pooled']:.2f} [{lo:.2f}, "
                   f"{hi:.2f}]); area under the curve median {f['auc']['median']:.3f}")
+        if f["final_outcomes"]:
+            say(NAME, f"{'':>10}  final episodes ended: "
+                      + ", ".join(f"{k} {v}" for k, v in f["final_outcomes"].items()))
         for thr in THRESHOLDS:
             s = f[f"env_steps_to_{int(thr * 100)}"]
             say(NAME, f"{'':>10}  {thr:.0%}: median {s['median']:.0f} env steps (range {s['min']:.0f}-{s['max']:.0f}), "

@@ -43,7 +43,9 @@ def _fake_run(root: Path, arm: str, seed: int, curve: list[tuple[int, float]], s
             w.writerow({"env_steps": steps, "eval_success": success, "wall_time_s": steps / 100})
             w.writerow({"env_steps": steps + 500, "eval_success": "", "wall_time_s": steps / 100 + 5})
     if finished:
-        (d / "eval.json").write_text(json.dumps({"successes": successes, "episodes": 100, "success_rate": successes / 100}))
+        outcomes = {"success": successes, "reached_then_lost": 100 - successes, "moved_not_reached": 0, "not_moved": 0}
+        (d / "eval.json").write_text(json.dumps({"successes": successes, "episodes": 100,
+                                                 "success_rate": successes / 100, "outcomes": outcomes}))
 
 
 @pytest.fixture
@@ -121,3 +123,5 @@ def test_the_summary_reports_differences_with_intervals(kept):
     c = out["differences"]["joint-constant"]["final_success"]
     assert c["ci"][0] < c["difference"] < c["ci"][1]
     assert "joint - extrinsic +0.65" in out["verdict"]
+    assert out["arms"]["joint"]["final_outcomes"]["success"] == 81 + 82 + 83
+    assert out["arms"]["joint"]["final_outcomes"]["reached_then_lost"] == 300 - (81 + 82 + 83)
