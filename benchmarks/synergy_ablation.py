@@ -210,12 +210,14 @@ def read_run(run_dir: Path) -> dict | None:
     if not (run_dir / "eval.json").exists():
         return None
     cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    rows = read_metrics(run_dir / "metrics.csv")
     return {
         "dir": str(run_dir),
         "seed": int(cfg.get("run", {}).get("seed", -1)),
         "budget": int(cfg.get("run", {}).get("total_env_steps", 0)),
         "code_version": cfg.get("run", {}).get("code_version", ""),
-        "curve": curve(read_metrics(run_dir / "metrics.csv")),
+        "curve": curve(rows),
+        "wall_s": max((r["wall_time_s"] for r in rows if r.get("wall_time_s") is not None), default=float("nan")),
         "eval": json.loads((run_dir / "eval.json").read_text()),
     }
 
@@ -313,12 +315,42 @@ def plot(by_arm: dict[str, list[dict]], budget: float, path: Path) -> None:
     plt.close(fig)
 
 
+LABELS = {"extrinsic": "extrinsic only", "joint": "synergy (joint)", "constant": "constant bonus (control)",
+          "shuffled": "shuffled bonus (control)", "surprise": "surprise (control)", "true-next": "true-next"}
+
+
+def table(by_arm: dict[str, list[dict]]) -> list[str]:
+    """The kept runs as the Markdown table of docs/results.md and the README, one row per (arm, seed)."""
+
+    def k(steps: float) -> str:
+        return "not reached" if steps != steps else f"{steps / 1000:.0f}k"
+
+    lines = ["| arm, seed | 25% at | 50% at | 80% at | best evaluation (20 episodes) | area under the curve "
+             "| final policy, 100 fresh episodes | reached the goal, then lost it | wall clock |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    budget = max(r["budget"] for runs in by_arm.values() for r in runs)
+    for arm in [a for a in ARMS if a in by_arm]:
+        for r in sorted(by_arm[arm], key=lambda r: r["seed"]):
+            best_v, best_s = max(((v, -s) for s, v in r["curve"]), default=(float("nan"), 0.0))
+            e = r["eval"]
+            lo, hi = wilson(e["successes"], e["episodes"])
+            lost = (e.get("outcomes") or {}).get("reached_then_lost")
+            lines.append(
+                f"| {LABELS.get(arm, arm)}, {r['seed']} | " + " | ".join(k(steps_to(r["curve"], t)) for t in THRESHOLDS)
+                + f" | {best_v:.2f} at {-best_s / 1000:.0f}k | {area_under(r['curve'], budget):.3f} "
+                f"| {e['successes']}/{e['episodes']} [{lo:.2f}, {hi:.2f}] | {'' if lost is None else lost} "
+                f"| {r['wall_s'] / 60:.1f} min |")
+    return lines
+
+
 def summarise(by_arm: dict[str, list[dict]], plot_path: Path | None = None) -> dict:
     if not by_arm:
         raise ValueError("synergy_ablation: no finished runs (directories ARM-sSEED holding eval.json)")
     budget = max(r["budget"] for runs in by_arm.values() for r in runs)
     versions = sorted({r["code_version"] for runs in by_arm.values() for r in runs})
     arms = {arm: arm_figures(runs, budget) for arm, runs in sorted(by_arm.items())}
+    for line in table(by_arm):
+        print(line, flush=True)
     for arm, f in arms.items():
         lo, hi = f["final_success_pooled_ci"]
         say(NAME, f"{arm:>10}: seeds {f['seeds']}; final success {', '.join(f'{x:.2f}' for x in f['final_success'])} "
@@ -337,8 +369,10 @@ def summarise(by_arm: dict[str, list[dict]], plot_path: Path | None = None) -> d
     diffs = differences(arms)
     for pair, d in diffs.items():
         f, a = d["final_success"], d["auc"]
+        auc_ci = (f"[{a['ci'][0]:+.3f}, {a['ci'][1]:+.3f}]" if a["ci"][0] == a["ci"][0]
+                  else "(no interval: an arm has one seed)")
         say(NAME, f"{pair:>16}: final success {f['difference']:+.3f} [{f['ci'][0]:+.3f}, {f['ci'][1]:+.3f}], "
-                  f"area under the curve {a['difference']:+.3f} [{a['ci'][0]:+.3f}, {a['ci'][1]:+.3f}] "
+                  f"area under the curve {a['difference']:+.3f} {auc_ci} "
                   f"(mean over seeds {f['seeds'][0]} vs {f['seeds'][1]}, 95% bootstrap)")
     text = verdict(arms)
     say(NAME, "verdict: " + text)

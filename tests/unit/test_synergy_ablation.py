@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.synergy_ablation import area_under, collect, steps_to, summarise, verdict, wilson
+from benchmarks.synergy_ablation import area_under, collect, steps_to, summarise, table, verdict, wilson
 from learner.metrics import METRICS_COLUMNS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -123,5 +123,11 @@ def test_the_summary_reports_differences_with_intervals(kept):
     c = out["differences"]["joint-constant"]["final_success"]
     assert c["ci"][0] < c["difference"] < c["ci"][1]
     assert "joint - extrinsic +0.65" in out["verdict"]
+    rows = table(collect(kept))
+    assert len(rows) == 2 + 9 and rows[0].startswith("| arm, seed |")
+    # joint seed 1: 25%, 50% at 20k, 80% at 40k, best 0.85 at 40k, area (0.2 x 10k + 0.5 x 20k) / 40k; 81/100;
+    # 19 reached then lost; wall 40000 / 100 + 5 s
+    assert rows[5] == ("| synergy (joint), 1 | 20k | 20k | 40k | 0.85 at 40k | 0.300 | 81/100 [0.72, 0.87] | 19 "
+                       "| 6.8 min |")
     assert out["arms"]["joint"]["final_outcomes"]["success"] == 81 + 82 + 83
     assert out["arms"]["joint"]["final_outcomes"]["reached_then_lost"] == 300 - (81 + 82 + 83)
