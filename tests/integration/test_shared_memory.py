@@ -52,11 +52,21 @@ def test_weights_cross_processes_in_shared_memory_only_when_enabled(shared_memor
     done = ctx.Event()
     with open_session(ZenohConfig(mode="peer", listen=[endpoint], shared_memory=shared_memory)) as hub:
         slot = WeightsSlot(28, 4)
-        sub = hub.declare_subscriber(key_weights(RUN), slot.on_sample)
+        via_shm: list[bool] = []  # per message, in arrival order: did it come in shared memory?
+
+        def on_sample(sample) -> None:
+            before = slot.via_shm
+            slot.on_sample(sample)
+            via_shm.append(slot.via_shm > before)
+
+        sub = hub.declare_subscriber(key_weights(RUN), on_sample)
         child = ctx.Process(target=_publisher, args=(endpoint, shared_memory, done), daemon=True)
         child.start()
         try:
-            wait_until(lambda: slot.received >= 10, timeout=90, what="10 weights messages from the child process")
+            if shared_memory:
+                wait_until(lambda: sum(via_shm) >= 10, timeout=90, what="10 weights messages in shared memory")
+            else:
+                wait_until(lambda: slot.received >= 10, timeout=90, what="10 weights messages from the child process")
         finally:
             done.set()
             child.join(30)
@@ -69,7 +79,9 @@ def test_weights_cross_processes_in_shared_memory_only_when_enabled(shared_memor
             np.testing.assert_array_equal(w, w0)
             np.testing.assert_array_equal(b, b0)
         if shared_memory:
-            # The first message may go over the socket while the shared-memory segment is set up (lazy mode).
-            assert slot.via_shm >= slot.received - 1, (slot.via_shm, slot.received)
+            # Ten came in shared memory (the wait above). The first message goes over the socket while the segment
+            # is set up (lazy mode), and under a loaded suite one more did (9 of 11 in shared memory, CI on
+            # 2026-12-24), so the check is that the socket carried the few, not that it carried exactly one.
+            assert sum(via_shm) > 2 * via_shm.count(False), via_shm
         else:
-            assert slot.via_shm == 0
+            assert slot.via_shm == 0 and not any(via_shm)
