@@ -169,7 +169,7 @@ def differences(arms: dict[str, dict], pairs: tuple[tuple[str, str], ...] = (("j
     return out
 
 
-def verdict(arms: dict[str, dict]) -> str:
+def verdict(arms: dict[str, dict], diffs: dict | None = None) -> str:
     """One sentence: joint against extrinsic and against the constant control, by the pooled final success's
     Wilson intervals (disjoint: a difference; overlapping: cannot be told)."""
     if "joint" not in arms or "extrinsic" not in arms:
@@ -191,7 +191,7 @@ def verdict(arms: dict[str, dict]) -> str:
     text = f"Final fresh-episode success, pooled over seeds (n >= {n} per arm): " + "; ".join(parts)
     diffs = [f"{pair.replace('-', ' - ')} {d['final_success']['difference']:+.2f} "
              f"[{d['final_success']['ci'][0]:+.2f}, {d['final_success']['ci'][1]:+.2f}]"
-             for pair, d in differences(arms).items()]
+             for pair, d in (differences(arms) if diffs is None else diffs).items()]
     if diffs:
         text += "; mean difference over seeds (95% bootstrap over seeds and episodes): " + ", ".join(diffs)
     return text + "."
@@ -374,7 +374,7 @@ def summarise(by_arm: dict[str, list[dict]], plot_path: Path | None = None) -> d
         say(NAME, f"{pair:>16}: final success {f['difference']:+.3f} [{f['ci'][0]:+.3f}, {f['ci'][1]:+.3f}], "
                   f"area under the curve {a['difference']:+.3f} {auc_ci} "
                   f"(mean over seeds {f['seeds'][0]} vs {f['seeds'][1]}, 95% bootstrap)")
-    text = verdict(arms)
+    text = verdict(arms, diffs)  # the bootstrap once: its differences, not drawn again
     say(NAME, "verdict: " + text)
     joint = arms.get("joint", {}).get("final_success_median", float("nan"))
     extrinsic = arms.get("extrinsic", {}).get("final_success_median", float("nan"))
