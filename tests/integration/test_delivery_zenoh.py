@@ -91,17 +91,21 @@ def test_every_seq_is_inserted_exactly_once_across_lost_acks_and_a_replay_restar
         stop.set()
         thread.join(timeout=60)
         assert not thread.is_alive()
-        last = actor.delivery.unacked.acked_upto
-        wait_until(lambda: len({s for s, _ in put if s <= last}) == last, timeout=30, what="the router's copy")
+        # The actor may put one more message between the last wait and `stop` (its ack then never reaches it): the
+        # messages to check are every seq it put, 1..delivery.seq (a seq is numbered and put in one call), acked or not.
+        sent = actor.delivery.seq
+        assert sent >= actor.delivery.unacked.acked_upto
+        wait_until(lambda: len({s for s, _ in put if s <= sent}) == sent, timeout=30, what="the router's copy")
+        wait_until(lambda: svc.buffer.episodes_inserted >= 2 * sent, timeout=30, what="every message put inserted")
         first_copy = {}
         for seq, digests in put:
             first_copy.setdefault(seq, digests)
-        expected = sorted(d for seq, ds in first_copy.items() if seq <= last for d in ds)
+        expected = sorted(d for seq, ds in first_copy.items() if seq <= sent for d in ds)
         stored = sorted(_digest(svc.buffer.obs[i]) for i in range(svc.buffer.n_episodes))
         assert stored == expected  # each seq's episodes once, none twice, none missing
         assert sorted(first_copy) == list(range(1, max(first_copy) + 1))  # seqs 1, 2, 3, ... with no hole
         assert svc.episode_gaps == 0 and svc.rejected == 0 and actor.delivery.unacked.dropped == 0 and actor.delivery.held.dropped == 0
-        dup = sum(1 for s, _ in put if s <= last) - last
+        dup = sum(1 for s, _ in put if s <= sent) - sent
         assert svc.duplicate_messages == dup >= 2  # every resend that arrived was recognised
 
 
