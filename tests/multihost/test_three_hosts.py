@@ -306,7 +306,7 @@ def b_reconnects_by_itself_after_its_link_is_down_for_20_s(run: Cluster) -> None
     for (_, u0, _), (t1, u1, _) in zip(progress, progress[1:], strict=False):
         since = t1 if u1 != u0 else since
         longest = max(longest, t1 - since)
-    lost = stats(obs, "actor", B)["episodes"] - episode_count(obs, B)
+    put_by_stats, heard = stats(obs, "actor", B)["episodes"], episode_count(obs, B)
     measured("B link up -> B's first episode on A", f"{t_back - t_up:.1f} s")
     back = alive_since(obs, "actor", B, t_down)
     measured("B link up -> B's liveliness seen on A again",
@@ -315,7 +315,9 @@ def b_reconnects_by_itself_after_its_link_is_down_for_20_s(run: Cluster) -> None
     c_gap = max(b - a for a, b in zip(arrivals, arrivals[1:], strict=False))
     measured("while B was cut off", f"the learner's updates stood still for {longest:.1f} s at most, C's episodes "
              f"stopped reaching A for {c_gap:.1f} s at most ({OUTAGE_S:.0f} s outage, actors in {ACTOR_MODE} mode)")
-    measured("episodes B put that did not reach A (so far)", str(lost))
+    # B's stats are published every stats_every_s, so A may already have heard episodes its last stats do not count:
+    # the two counts side by side (every episode's arrival is checked, by seq, in the next part), not a difference.
+    measured("B's episodes so far", f"{put_by_stats} put by its last stats on A, {heard} heard on A")
     assert run.procs["actor_b"].alive(), run.report(["actor_b"])
     # B follows the learner's weights again (broadcast every 20 updates)
     wait(run, lambda: any(e[1] >= max(versions_published(run.observed(), 0, t_up)) for e in
