@@ -187,7 +187,7 @@ def verdict(arms: dict[str, dict], diffs: dict | None = None) -> str:
     parts = [compare("joint", "extrinsic")]
     if "constant" in arms:
         parts.append(compare("joint", "constant"))
-    n = min(len(a["seeds"]) for a in arms.values())
+    n = min(len(arms[a]["seeds"]) for a in ("joint", "extrinsic", "constant") if a in arms)  # the arms compared
     text = f"Final fresh-episode success, pooled over seeds (n >= {n} per arm): " + "; ".join(parts)
     diffs = [f"{pair.replace('-', ' - ')} {d['final_success']['difference']:+.2f} "
              f"[{d['final_success']['ci'][0]:+.2f}, {d['final_success']['ci'][1]:+.2f}]"

@@ -81,6 +81,8 @@ def test_verdict_says_behind_when_synergy_hurts():
         "extrinsic": {"final_success_pooled": 0.6, "final_success_pooled_ci": [0.55, 0.65], "seeds": [1, 2, 3]},
     }
     assert "joint is behind extrinsic" in verdict(arms)
+    arms["true-next"] = {"final_success_pooled": 0.3, "final_success_pooled_ci": [0.2, 0.4], "seeds": [1]}
+    assert "(n >= 3 per arm)" in verdict(arms)  # a once-each arm beside the protocol does not count in its n
 
 
 def test_the_command_summarises_kept_runs_without_training(kept):
