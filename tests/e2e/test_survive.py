@@ -172,9 +172,6 @@ def test_kill9_replay_server_is_restored_from_its_snapshot(tmp_path):
         assert int(restored.group(1)) == arrays["actions"].shape[0]
         assert int(restored.group(2)) == meta["episodes_inserted"]
         assert restored.group(3) == buffer_checksum(arrays) == meta["checksum"]
-        updates_at_kill = _updates(t)
-        wait_until(lambda: _updates(t) > updates_at_kill + 20, timeout=120, what="the learner to update again")
-        print(f"learner updating again {time.monotonic() - killed_at:.1f} s after kill -9 of the replay server")
         assert "restart 1: replay started again" in t.out()
         # While it was gone the learner said it waited, the actor held its rounds, and both said when it was back
         wait_until(lambda: "[learner] a replay server is alive again after" in t.log("learner"), timeout=30,
@@ -187,6 +184,13 @@ def test_kill9_replay_server_is_restored_from_its_snapshot(tmp_path):
         assert t.wait(timeout=300) == 0, t.out()[-3000:]
         last = final_row(t.run_dir)
         assert last["restarts"] == 1 and last["env_steps"] >= 5000
+        # The learner trained again after the restart: its updates rose past where the outage left them. Read from the
+        # finished run's rows, not waited for while it runs: an actor sending what it held can end a 5,000-step budget
+        # within a second of the restore, before any fixed number of further updates.
+        after = [r for r in t.rows() if r["restarts"] == 1]
+        assert after and max(r["updates"] for r in after) > min(r["updates"] for r in after), after
+        again = next(r for r in after if r["updates"] > after[0]["updates"])
+        print(f"learner updating again by wall_time_s {again['wall_time_s']:.1f} (replay killed {time.monotonic() - killed_at:.0f} s before the run ended)")
         assert processes_mentioning(str(t.run_dir)) == []
     finally:
         t.close()
