@@ -189,11 +189,11 @@ def verdict(arms: dict[str, dict], diffs: dict | None = None) -> str:
         parts.append(compare("joint", "constant"))
     n = min(len(arms[a]["seeds"]) for a in ("joint", "extrinsic", "constant") if a in arms)  # the arms compared
     text = f"Final fresh-episode success, pooled over seeds (n >= {n} per arm): " + "; ".join(parts)
-    diffs = [f"{pair.replace('-', ' - ')} {d['final_success']['difference']:+.2f} "
-             f"[{d['final_success']['ci'][0]:+.2f}, {d['final_success']['ci'][1]:+.2f}]"
-             for pair, d in (differences(arms) if diffs is None else diffs).items()]
-    if diffs:
-        text += "; mean difference over seeds (95% bootstrap over seeds and episodes): " + ", ".join(diffs)
+    said = [f"{pair.replace('-', ' - ')} {d['final_success']['difference']:+.2f} "
+            f"[{d['final_success']['ci'][0]:+.2f}, {d['final_success']['ci'][1]:+.2f}]"
+            for pair, d in (differences(arms) if diffs is None else diffs).items()]
+    if said:
+        text += "; mean difference over seeds (95% bootstrap over seeds and episodes): " + ", ".join(said)
     return text + "."
 
 
